@@ -1,0 +1,130 @@
+"""The deterministic actor network shared by every RL agent, its file format, and the controller
+that runs a frozen actor in the loop.
+
+Observation layout (200 values): the last 50 samples of the 4 sensors, newest first, time-major:
+``obs[4*k + j]`` = sensor j+1 at lag k (k = 0 is the newest sample y(n-1)), in volts.
+The network sees ``obs * obs_scale`` and its last layer is tanh, scaled by ``action_scale_v``
+(2 V), so actions never leave +-2 V.
+
+File (``torch.save`` of a plain dict, loaded with ``weights_only=True``):
+    {"format": "avcbench-actor-v1", "agent": "ddpg", "obs_dim": 200, "act_dim": 4,
+     "hidden": [200, 200, 200], "activation": "tanh", "obs_scale": float, "action_scale_v": 2.0,
+     "state_dict": {"net.0.weight": ..., ...}, "provenance": {"command": str, "seed": int, ...}}
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller
+from plants.errors import BadInput
+
+HISTORY = 50
+OBS_DIM = HISTORY * N_SENSORS
+FORMAT = "avcbench-actor-v1"
+
+
+class ActorMLP(nn.Module):
+    """obs (..., 200) V -> drives (..., 4) V in [-action_scale_v, action_scale_v].
+
+    ``net`` is Linear/tanh blocks ending in Linear; forward applies obs_scale, net, tanh, scale."""
+
+    def __init__(self, obs_dim: int = OBS_DIM, act_dim: int = N_ACTUATORS, hidden=(200, 200, 200),
+                 obs_scale: float = 1.0, action_scale_v: float = DRIVE_LIMIT_V):
+        super().__init__()
+        layers: list[nn.Module] = []
+        last = obs_dim
+        for width in hidden:
+            layers += [nn.Linear(last, width), nn.Tanh()]
+            last = width
+        layers.append(nn.Linear(last, act_dim))
+        self.net = nn.Sequential(*layers)
+        self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
+        self.obs_scale = float(obs_scale)
+        self.action_scale_v = float(action_scale_v)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs * self.obs_scale)) * self.action_scale_v
+
+
+def save_actor(path: str | Path, actor: ActorMLP, agent: str, provenance: dict[str, Any]) -> None:
+    """Write an actor file atomically (see the module docstring for the format)."""
+    from plants.fileio import atomic_write_bytes
+
+    payload = {
+        "format": FORMAT, "agent": agent, "obs_dim": actor.obs_dim, "act_dim": actor.act_dim,
+        "hidden": list(actor.hidden), "activation": "tanh", "obs_scale": actor.obs_scale,
+        "action_scale_v": actor.action_scale_v,
+        "state_dict": {k: v.detach().to(torch.float32).contiguous() for k, v in actor.state_dict().items()},
+        "provenance": provenance,
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_actor(path: str | Path) -> tuple[ActorMLP, dict[str, Any]]:
+    """Read an actor file; a missing, truncated, foreign or mis-shaped file raises ``BadInput``.
+
+    Returns (actor in eval mode, float32; the file's metadata without the weights)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such actor file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated or not a torch file
+        raise BadInput(f"{path}: not a readable actor file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise BadInput(f"{path}: not an avcbench actor file (expected format {FORMAT!r})")
+    try:
+        actor = ActorMLP(int(payload["obs_dim"]), int(payload["act_dim"]), tuple(payload["hidden"]),
+                         float(payload["obs_scale"]), float(payload["action_scale_v"]))
+        actor.load_state_dict(payload["state_dict"])
+    except Exception as exc:
+        raise BadInput(f"{path}: actor weights do not match their declared shape ({str(exc).splitlines()[0][:160]})") from None
+    if actor.obs_dim != OBS_DIM or actor.act_dim != N_ACTUATORS:
+        raise BadInput(f"{path}: actor maps {actor.obs_dim} -> {actor.act_dim}, expected {OBS_DIM} -> {N_ACTUATORS}")
+    actor.eval()
+    meta = {k: v for k, v in payload.items() if k != "state_dict"}
+    return actor, meta
+
+
+def actor_hash(actor: ActorMLP) -> str:
+    """sha256 (hex, 16 chars) over the actor's float32 weights in state_dict order and its scales."""
+    h = hashlib.sha256()
+    for k, v in actor.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
+    h.update(np.array([actor.obs_scale, actor.action_scale_v], dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+class ActorController(Controller):
+    """Runs a frozen actor: keeps the 50-sample sensor history (zeros at reset) and maps it to drives."""
+
+    uses_reference = False
+
+    def __init__(self, actor: ActorMLP, name: str = "actor"):
+        self.actor = actor.eval()
+        self.name = name
+        self._hist = np.zeros((1, HISTORY, N_SENSORS))
+
+    def reset(self, batch_size: int) -> None:
+        self._hist = np.zeros((batch_size, HISTORY, N_SENSORS))
+
+    def observation(self) -> np.ndarray:
+        """(B, 200) float32 observation in the layout above."""
+        return self._hist.reshape(self._hist.shape[0], OBS_DIM).astype(np.float32)
+
+    def step(self, sensors_v, reference_v=None):
+        self._hist[:, 1:] = self._hist[:, :-1]
+        self._hist[:, 0] = sensors_v
+        with torch.no_grad():
+            act = self.actor(torch.from_numpy(self.observation()))
+        return act.numpy().astype(np.float64)

@@ -1,0 +1,157 @@
+"""Closed-loop evaluation: a controller in the loop with a plant under a scenario, batched.
+
+One evaluation = an uncontrolled run and a controlled run of the same plant (same exciter drive,
+same sensor-noise seed), ``warmup_s`` seconds discarded, then ``seconds`` scored. Batch row r uses
+seed ``seed + r`` (its own exciter realisation; for ``perturbed:TIER`` its own plant member).
+
+Loop at sample n (``agents.base``): u(n) = controller(y(n-1), x0(n)); u(n) clipped to +-2 V;
+y(n) = plant([x0(n), u(n)]). A run is ``stable`` while every sensor stays finite and below
+``UNBOUNDED_V``; an unbounded run stops there and is scored as such.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, Controller, DesignContext
+from bench import metrics
+from plants.errors import BadInput
+
+UNBOUNDED_V = 50.0  # sensor volts beyond which a loop counts as unbounded (ADC range is +-10 V)
+
+
+@dataclass
+class Run:
+    """Signals of one run: x0 (B, T), sensors (B, T, 4), drives (B, T, 4) V (after clipping)."""
+
+    x0: np.ndarray
+    sensors: np.ndarray
+    drives: np.ndarray
+    stable: np.ndarray          # (B,) bool
+    clipped_fraction: np.ndarray  # (B,) fraction of samples with any drive at the limit
+    seconds_wall: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def run_loop(plant, controller: Controller | None, x0: np.ndarray) -> Run:
+    """Run ``plant`` (batch B) for T samples with exciter ``x0`` (B, T) V under ``controller``
+    (None: uncontrolled, open loop). The plant is reset first."""
+    b, t = x0.shape
+    if plant.batch_size != b:
+        raise ValueError(f"plant batch {plant.batch_size} != exciter batch {b}")
+    plant.reset()
+    t0 = time.perf_counter()
+    if controller is None:
+        drive = np.zeros((b, t, 5))
+        drive[:, :, 0] = x0
+        if plant.linear:
+            y = plant.simulate(drive)
+        else:
+            y = np.empty((b, t, 4))
+            for n in range(t):
+                y[:, n] = plant.step(drive[:, n])
+        stable = np.all(np.isfinite(y) & (np.abs(y) < UNBOUNDED_V), axis=(1, 2))
+        return Run(x0, y, np.zeros((b, t, N_ACTUATORS)), stable, np.zeros(b), time.perf_counter() - t0)
+    controller.reset(b)
+    sensors = np.zeros((b, t, 4))
+    drives = np.zeros((b, t, N_ACTUATORS))
+    stable = np.ones(b, bool)
+    clipped = np.zeros(b)
+    y_prev = np.zeros((b, 4))
+    u_full = np.zeros((b, 5))
+    uses_ref = controller.uses_reference
+    for n in range(t):
+        u = controller.step(y_prev, x0[:, n] if uses_ref else None)
+        u = np.asarray(u, dtype=np.float64).reshape(b, N_ACTUATORS)
+        bad = ~np.isfinite(u)
+        if bad.any():
+            u = np.where(bad, 0.0, u)
+            stable &= ~bad.any(axis=1)
+        at_limit = np.abs(u) >= DRIVE_LIMIT_V
+        clipped += at_limit.any(axis=1)
+        u = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        u_full[:, 0] = x0[:, n]
+        u_full[:, 1:] = u
+        y = plant.step(u_full)
+        drives[:, n] = u
+        ok = np.isfinite(y).all(axis=1) & (np.abs(y) < UNBOUNDED_V).all(axis=1)
+        if not ok.all():
+            stable &= ok
+            y = np.where(ok[:, None], y, np.nan_to_num(np.clip(y, -UNBOUNDED_V, UNBOUNDED_V)))
+            if not stable.any():
+                sensors[:, n:] = y[:, None, :]
+                break
+        sensors[:, n] = y
+        y_prev = y
+    return Run(x0, sensors, drives, stable, clipped / t, time.perf_counter() - t0, controller.info())
+
+
+@dataclass
+class Evaluation:
+    """Both runs and the scores of every batch row (``results``: the contract's JSON dicts)."""
+
+    uncontrolled: Run
+    controlled: Run
+    results: list
+    warmup_samples: int
+
+
+def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "sim1", seconds: float = 30.0,
+             warmup: float = 5.0, seed: int = 0, batch: int = 1, model: str = "fir",
+             options: dict | None = None) -> Evaluation:
+    """Evaluate ``controller`` (a name or a built Controller) on ``plant`` under ``scenario``."""
+    from agents.registry import make_controller
+    from plants.registry import make_plant
+    from plants.scenarios import make_scenario
+
+    if not seconds > 0:
+        raise BadInput(f"--seconds must be > 0, got {seconds}")
+    if warmup < 0:
+        raise BadInput(f"--warmup must be >= 0, got {warmup}")
+    if batch < 1:
+        raise BadInput(f"--batch must be >= 1, got {batch}")
+    scen = make_scenario(scenario)
+    plant_obj = make_plant(plant, batch_size=batch, seed=seed)
+    fs = plant_obj.fs_hz
+    n_warm = int(round(warmup * fs))
+    n = n_warm + int(round(seconds * fs))
+    x0 = scen.drive(n, fs, seed=seed, batch=batch)
+    if isinstance(controller, Controller):
+        ctrl = controller
+    else:
+        ctx = DesignContext(model=model, plant=plant, scenario=scenario, batch_size=batch, seed=seed, fs_hz=fs,
+                            options=dict(options or {}))
+        ctrl = make_controller(controller, ctx)
+    unc = run_loop(plant_obj, None, x0)
+    plant_obj.manual_seed(seed)  # same sensor noise in both runs
+    ctl = run_loop(plant_obj, ctrl, x0)
+    results = [score(ctrl.name, plant, scenario, seed + r, seconds, fs, unc, ctl, r, n_warm, scen)
+               for r in range(batch)]
+    return Evaluation(unc, ctl, results, n_warm)
+
+
+def score(controller: str, plant: str, scenario: str, seed: int, seconds: float, fs: float,
+          unc: Run, ctl: Run, row: int, n_warm: int, scen) -> dict:
+    """The contract's ``evaluate --json`` document for batch row ``row``."""
+    yu = unc.sensors[row, n_warm:]
+    yc = ctl.sensors[row, n_warm:]
+    ru, rc = metrics.rms(yu, axis=0), metrics.rms(yc, axis=0)
+    peaks = metrics.psd_peaks(yu, yc, fs, scen.tones_hz if scen.tonal else (), scen.peak_band_hz)
+    stable = bool(ctl.stable[row] and unc.stable[row])
+    clean = lambda v: [float(x) if np.isfinite(x) else None for x in v]  # noqa: E731  JSON has no NaN
+    result = {
+        "controller": controller, "plant": plant, "scenario": scenario, "seed": int(seed),
+        "seconds": float(seconds), "fs": float(fs),
+        "rms": {"uncontrolled": clean(ru), "controlled": clean(rc),
+                "reduction_pct": clean(metrics.reduction_pct(ru, rc))},
+        "psd_peaks": [{k: (v if not isinstance(v, float) or np.isfinite(v) else None) for k, v in p.items()}
+                      for p in peaks],
+        "actuator_max_abs_v": float(np.max(np.abs(ctl.drives[row, n_warm:]))) if ctl.drives.size else 0.0,
+        "stable": stable,
+        "clipped_fraction": float(ctl.clipped_fraction[row]),
+        "kind": "emulated experiment" if plant == "rig" else "simulation",
+        "controller_info": ctl.info,
+    }
+    return result

@@ -1,0 +1,303 @@
+"""The batched TorchRL environment over any plant of the family (``make_env``).
+
+One env step applies one sample at 1 kHz to B plants at once:
+
+- ``action`` (B, 4): actuator drives u(n) in volts, bounded to [-2, 2] V (out-of-range finite values
+  are clipped like the hardware; NaN/inf raise ``BadInput`` before the plant state is touched);
+- the exciter drive x0(n) comes from the scenario (``plants.scenarios``), one realisation per row,
+  redrawn at every reset of that row;
+- the plant answers y(n) (B, 4) V; ``reward`` (B, 1) = -(y1(n)^2 + y2(n)^2 + y3(n)^2 + y4(n)^2) V^2;
+- ``observation`` (B, 200): the last 50 sensor samples, newest first, time-major, as
+  ``agents.mlp`` expects: ``obs[4*k + j]`` = sensor j+1 at lag k (after the step, lag 0 is y(n));
+  zeros at reset.
+- Episodes end by truncation after ``max_steps`` steps (default 1e5, the paper's episode); the done
+  spec declares ``done``, ``terminated`` (always False: the plant never terminates) and ``truncated``.
+  Partial resets arrive as the boolean ``"_reset"`` entry (B, 1).
+
+Exciter: tonal scenarios are exact (closed form, random phases per row and reset); band noise is the
+scenario's filter (4th-order Butterworth band-pass, scaled to the scenario's RMS) run as a stream
+with per-row filter state, so long episodes cost O(1) per step. Option ``random_tones=K`` adds K sines
+per row at frequencies drawn uniformly in the scenario's band (``tone_amp_v`` range), redrawn at reset.
+
+Plants: ``fir``, ``fir:PATH`` and ``perturbed:*`` are stepped in torch (float32, one matrix product per
+step; ``perturbed:TIER`` draws a different member per row at every reset of that row); ``ode``,
+``ode-corrected`` and ``rig`` are stepped by their numpy implementation.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from plants.errors import BadInput
+
+HISTORY = 50
+N_SENSORS = 4
+N_ACTUATORS = 4
+OBS_DIM = HISTORY * N_SENSORS
+DRIVE_LIMIT_V = 2.0
+PAPER_EPISODE_STEPS = 100_000
+_CHUNK = 1024  # exciter samples generated per row at a time
+
+_OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype"}
+
+
+class _Exciter:
+    """Streaming exciter x0 for B rows: ``next()`` -> (B,) float64 V; ``reset(mask, rng)`` redraws rows."""
+
+    def __init__(self, scenario, batch: int, fs_hz: float, random_tones: int, tone_amp_v: tuple):
+        from scipy.signal import butter
+
+        self.scen, self.b, self.fs = scenario, batch, fs_hz
+        self.k_rand = int(random_tones)
+        self.tone_amp_v = tone_amp_v
+        self.t = np.zeros(batch, dtype=np.int64)       # sample index within the row's episode
+        n_fixed = len(scenario.tones_hz) if scenario.kind == "tones" else 0
+        self.freqs = np.zeros((batch, n_fixed + self.k_rand))
+        self.amps = np.zeros_like(self.freqs)
+        self.phases = np.zeros_like(self.freqs)
+        if scenario.kind == "band":
+            from plants.scenarios import _band_rms
+
+            self.sos = butter(4, list(scenario.band_hz), btype="bandpass", fs=fs_hz, output="sos")
+            self.gain = scenario.rms_v / _band_rms(self.sos, fs_hz)
+            self.zi = np.zeros((self.sos.shape[0], batch, 2))
+        self.buf = np.zeros((batch, _CHUNK))
+        self.pos = _CHUNK  # force a refill
+        self.rng = np.random.default_rng(0)
+        self._all = np.arange(batch)
+
+    def reset(self, mask: np.ndarray, rng: np.random.Generator) -> None:
+        from scipy.signal import sosfilt
+
+        rows = np.flatnonzero(mask)
+        if rows.size == 0:
+            return
+        self.rng = rng
+        self.t[rows] = 0
+        scen = self.scen
+        n_fixed = len(scen.tones_hz) if scen.kind == "tones" else 0
+        if n_fixed:
+            self.freqs[rows, :n_fixed] = scen.tones_hz
+            self.amps[rows, :n_fixed] = scen.amps_v
+        if self.k_rand:
+            lo, hi = scen.band_hz if scen.kind != "tones" else (min(scen.tones_hz) - 2, max(scen.tones_hz) + 2)
+            self.freqs[rows, n_fixed:] = rng.uniform(lo, hi, (rows.size, self.k_rand))
+            self.amps[rows, n_fixed:] = rng.uniform(*self.tone_amp_v, (rows.size, self.k_rand))
+        self.phases[rows] = rng.uniform(0, 2 * np.pi, (rows.size, self.freqs.shape[1]))
+        if scen.kind == "band":
+            # a burn-in of 2 s of filtered noise so the filter has forgotten its zero start
+            burn = int(2 * self.fs)
+            zi0 = np.zeros((self.sos.shape[0], rows.size, 2))
+            _, zi = sosfilt(self.sos, rng.standard_normal((rows.size, burn)), axis=-1, zi=zi0)
+            self.zi[:, rows] = zi
+        # the buffered future samples of the reset rows are stale: regenerate just those rows
+        n_left = _CHUNK - self.pos
+        if n_left > 0:
+            self.buf[rows, self.pos:] = self._gen(rows, self.t[rows], n_left)
+
+    def _gen(self, rows: np.ndarray, t_start: np.ndarray, n: int) -> np.ndarray:
+        """The next ``n`` samples of ``rows`` (starting at per-row sample ``t_start``); advances the
+        noise filter state of those rows. (len(rows), n) V."""
+        from scipy.signal import chirp, sosfilt
+
+        t = (t_start[:, None] + np.arange(n)[None, :]) / self.fs
+        x = np.zeros((rows.size, n))
+        if self.freqs.shape[1]:
+            x += np.einsum("bk,bkn->bn", self.amps[rows],
+                           np.sin(2 * np.pi * self.freqs[rows, :, None] * t[:, None, :] + self.phases[rows, :, None]))
+        if self.scen.kind == "band":
+            y, zi = sosfilt(self.sos, self.rng.standard_normal((rows.size, n)), axis=-1, zi=self.zi[:, rows])
+            self.zi[:, rows] = zi
+            x += self.gain * y
+        elif self.scen.kind == "chirp":
+            from plants.scenarios import CHIRP_AMP_V
+
+            lo, hi = self.scen.band_hz
+            x += CHIRP_AMP_V * chirp(t, f0=lo, t1=10.0, f1=hi, method="linear")
+        return x
+
+    def _refill(self) -> None:
+        self.buf = self._gen(self._all, self.t, _CHUNK)
+        self.pos = 0
+
+    def next(self) -> np.ndarray:
+        if self.pos >= _CHUNK:
+            self._refill()
+        x = self.buf[:, self.pos]
+        self.pos += 1
+        self.t += 1
+        return x
+
+
+class VibrationEnv(EnvBase):
+    """Batched active-vibration-control environment (see the module docstring).
+
+    Args:
+        plant: a plant name (``plants.registry``).
+        batch_size: B, plants stepped together.
+        scenario: exciter scenario name (``plants.scenarios``).
+        seed: seeds the exciter realisations, perturbed members and sensor noise.
+        max_steps: episode length in steps (samples at 1 kHz); truncation.
+        random_tones: K extra random in-band sines per row (0: the scenario only, as the paper).
+        tone_amp_v: (lo, hi) V amplitude range of the random tones.
+    """
+
+    batch_locked = True
+
+    def __init__(self, plant: str = "fir", batch_size: int = 1, scenario: str = "noise", seed: int = 0,
+                 max_steps: int = PAPER_EPISODE_STEPS, random_tones: int = 0, tone_amp_v=(0.05, 0.4),
+                 dtype=torch.float32):
+        from plants.registry import make_plant, parse_plant_name
+        from plants.scenarios import make_scenario
+
+        if int(batch_size) < 1:
+            raise BadInput(f"batch_size must be >= 1, got {batch_size}")
+        if int(max_steps) < 1:
+            raise BadInput(f"max_steps must be >= 1, got {max_steps}")
+        if int(random_tones) < 0:
+            raise BadInput(f"random_tones must be >= 0, got {random_tones}")
+        b = int(batch_size)
+        super().__init__(batch_size=torch.Size([b]), device="cpu")
+        self.plant_name, self.scenario_name = plant, scenario
+        self.max_steps = int(max_steps)
+        self.kind, self._plant_args = parse_plant_name(plant)
+        self.scenario = make_scenario(scenario)
+        self.plant = make_plant(plant, batch_size=b, seed=seed)
+        self.fs_hz = float(self.plant.fs_hz)
+        self._dtype = dtype
+        self._b = b
+        self._torch_fir = hasattr(self.plant, "weights") and hasattr(self.plant, "taps")
+        self._redraw_members = self.kind == "perturbed" and self._plant_args.get("seed") is None
+        if self._torch_fir:
+            self._taps = int(self.plant.taps)
+            self._set_weights(torch.as_tensor(self.plant.weights, dtype=torch.float64))
+            self._hist = torch.zeros(b, 2 * self._taps * 5, dtype=dtype)
+            self._pos = 0
+        self._exc = _Exciter(self.scenario, b, self.fs_hz, random_tones, tuple(tone_amp_v))
+        self._obs = torch.zeros(b, OBS_DIM, dtype=dtype)
+        self._steps = torch.zeros(b, dtype=torch.int64)
+        self._drive64 = np.zeros((b, 5))
+        self._make_specs()
+        self.set_seed(seed)
+
+    # -- specs ------------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        b, dt = self.batch_size, self._dtype
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*b, OBS_DIM), dtype=dt),
+            step_count=Bounded(low=0, high=self.max_steps, shape=(*b, 1), dtype=torch.int64),
+            shape=b)
+        self.action_spec = Bounded(low=-DRIVE_LIMIT_V, high=DRIVE_LIMIT_V, shape=(*b, N_ACTUATORS), dtype=dt)
+        self.reward_spec = Unbounded(shape=(*b, 1), dtype=dt)
+        self.done_spec = Composite(
+            done=Bounded(low=0, high=1, shape=(*b, 1), dtype=torch.bool),
+            terminated=Bounded(low=0, high=1, shape=(*b, 1), dtype=torch.bool),
+            truncated=Bounded(low=0, high=1, shape=(*b, 1), dtype=torch.bool),
+            shape=b)
+
+    # -- plant ------------------------------------------------------------------------------
+    def _set_weights(self, w: torch.Tensor) -> None:
+        """w: (4, 5, N) shared or (B, 4, 5, N) per row -> flat (.., N*5, 4) matching the history layout."""
+        n = w.shape[-1]
+        # build explicitly: row index k*5 + i, column o  <- w[.., o, i, k]
+        wf = w.permute(*range(w.ndim - 3), w.ndim - 1, w.ndim - 2, w.ndim - 3).reshape(*w.shape[:-3], n * 5, 4)
+        self._shared = w.ndim == 3
+        self._wflat = wf.to(self._dtype).contiguous()
+
+    def _redraw(self, rows: np.ndarray) -> None:
+        """perturbed:TIER: a fresh member for each row in ``rows`` (member seeds drawn from the env rng)."""
+        from plants.fir import load_fir_plant
+        from plants.perturb import perturb_weights
+
+        if not hasattr(self, "_nominal"):
+            self._nominal = load_fir_plant().weights
+        tier = self._plant_args["tier"]
+        seeds = self._rng.integers(0, 2**31 - 1, rows.size)
+        for r, s in zip(rows, seeds):
+            w = torch.as_tensor(perturb_weights(self._nominal, tier, int(s)))
+            self._wflat[r] = w.permute(2, 1, 0).reshape(self._taps * 5, 4).to(self._dtype)
+
+    def _plant_step(self, drive: torch.Tensor) -> torch.Tensor:
+        """drive (B, 5) V -> sensors (B, 4) V (the env dtype)."""
+        if self._torch_fir:
+            n5 = self._taps * 5
+            self._pos = (self._pos - 1) % self._taps
+            p = self._pos * 5
+            self._hist[:, p:p + 5] = drive
+            self._hist[:, p + n5:p + n5 + 5] = drive
+            win = self._hist[:, p:p + n5]
+            if self._shared:
+                return win @ self._wflat
+            return torch.bmm(win.unsqueeze(1), self._wflat).squeeze(1)
+        y = self.plant.step(drive.to(torch.float64).numpy())
+        return torch.from_numpy(np.asarray(y)).to(self._dtype)
+
+    # -- EnvBase ----------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        mask_t = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask_t = tensordict.get("_reset").reshape(self._b)
+        mask = np.ones(self._b, bool) if mask_t is None else mask_t.numpy().astype(bool)
+        rows = np.flatnonzero(mask)
+        if rows.size:
+            if self._torch_fir:
+                self._hist[torch.as_tensor(rows)] = 0
+                if self._redraw_members:
+                    self._redraw(rows)
+            else:
+                self.plant.reset(mask)
+            self._exc.reset(mask, self._rng)
+            self._obs[torch.as_tensor(rows)] = 0
+            self._steps[torch.as_tensor(rows)] = 0
+        false = torch.zeros(self._b, 1, dtype=torch.bool)
+        return TensorDict({"observation": self._obs.clone(), "step_count": self._steps.unsqueeze(-1).clone(),
+                           "done": false, "terminated": false.clone(), "truncated": false.clone()},
+                          batch_size=self.batch_size)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        act = tensordict.get("action")
+        if act.shape != (self._b, N_ACTUATORS):
+            raise BadInput(f"action must have shape ({self._b}, {N_ACTUATORS}), got {tuple(act.shape)}")
+        if not bool(torch.isfinite(act).all()):
+            bad = int((~torch.isfinite(act)).any(-1).nonzero()[0, 0])
+            raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
+        drive = torch.empty(self._b, 5, dtype=self._dtype)
+        drive[:, 0] = torch.from_numpy(self._exc.next())
+        drive[:, 1:] = act.clamp(-DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        y = self._plant_step(drive)
+        obs = torch.cat([y, self._obs[:, :-N_SENSORS]], dim=1)
+        self._obs = obs
+        reward = -(y * y).sum(-1, keepdim=True)
+        self._steps += 1
+        trunc = (self._steps >= self.max_steps).unsqueeze(-1)
+        return TensorDict({"observation": obs, "step_count": self._steps.unsqueeze(-1).clone(), "reward": reward,
+                           "done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()},
+                          batch_size=self.batch_size)
+
+    def _set_seed(self, seed: int | None):
+        seed = 0 if seed is None else int(seed)
+        self._seed = seed
+        self._rng = np.random.default_rng([seed, 0xE27])
+        self.plant.manual_seed(seed)
+        # a fresh episode everywhere: new exciter realisations (and members for perturbed:TIER)
+        if hasattr(self, "_exc"):
+            self._reset(None)
+        return seed
+
+    def exciter_info(self) -> dict:
+        """Frequencies (Hz) and amplitudes (V) of the tones currently driving each row."""
+        return {"freqs_hz": self._exc.freqs.copy(), "amps_v": self._exc.amps.copy()}
+
+
+def make_env(plant: str = "fir", batch_size: int = 1, scenario: str = "noise", seed: int = 0,
+             **options) -> VibrationEnv:
+    """The batched TorchRL environment (contract entry point). Options: ``max_steps`` (episode
+    length, default 1e5), ``random_tones`` (K extra random in-band sines per row), ``tone_amp_v``
+    ((lo, hi) V), ``dtype`` (torch dtype, default float32). Unknown options raise ``BadInput``."""
+    unknown = set(options) - _OPTIONS
+    if unknown:
+        raise BadInput(f"make_env: unknown option(s) {', '.join(sorted(unknown))}; accepted: {', '.join(sorted(_OPTIONS))}")
+    return VibrationEnv(plant, batch_size, scenario, seed, **options)
