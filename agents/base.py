@@ -73,6 +73,10 @@ class NoControl(Controller):
     name = "none"
 
     def __init__(self, ctx: DesignContext | None = None):
+        if ctx is not None and ctx.options:
+            from plants.errors import BadInput
+
+            raise BadInput(f"controller 'none' takes no options, got {', '.join(sorted(ctx.options))}")
         self._b = (ctx.batch_size if ctx else 1)
 
     def reset(self, batch_size: int) -> None:

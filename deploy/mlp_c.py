@@ -269,8 +269,8 @@ FAST_TANH_RULES = r"""
 $(B)/@p@_fast.o: $(KERNEL) $(B)/.dir
 	$(CC) $(STD) -O3 $(ARCH) -D@P@_FAST_TANH -c -o $@ @p@.c
 
-$(B)/bench_fast: bench.c @p@_vectors.h $(B)/@p@_fast.o $(B)/tanh_err
-	$(CC) $(STD) -O3 $(ARCH) -DBENCH_NAIVE=0 '-DBENCH_LABEL="fast_tanh_"' -o $@ bench.c $(B)/@p@_fast.o $(LDLIBS)
+$(B)/bench_fast: bench.c @p@_vectors.h $(B)/@p@_fast.o $(B)/tanh_err $(B)/vectors.o
+	$(CC) $(STD) -O3 $(ARCH) -DBENCH_NAIVE=0 '-DBENCH_LABEL="fast_tanh_"' -o $@ bench.c $(B)/@p@_fast.o $(B)/vectors.o $(LDLIBS)
 
 $(B)/tanh_err: tanh_err.c @p@.c @p@.h @p@_weights.h $(B)/.dir
 	$(CC) $(STD) -O2 -D@P@_FAST_TANH -o $@ tanh_err.c $(LDLIBS)
@@ -404,7 +404,7 @@ def generate(actor: ActorMLP, p: str, inputs: np.ndarray, outputs: np.ndarray, *
     files[f"{p}_naive_weights.h"] = "\n".join(naive_text)
     ncode, nlast = _layer_calls(layers, p, "naive", "dense_rows")
     files[f"{p}_naive.c"] = cgen.fill(NAIVE_C, p=p, P=P, GENERATOR=cgen.GENERATOR, LAYERS=ncode, LAST=nlast)
-    files[f"{p}_vectors.h"] = cgen.vectors_header(p, inputs, outputs, vectors_provenance)
+    files[f"{p}_vectors.h"], files[f"{p}_vectors.c"] = cgen.vectors_sources(p, inputs, outputs, vectors_provenance)
     files["test.c"] = cgen.test_c(p)
     files["bench.c"] = cgen.bench_c(p)
     files["tanh_err.c"] = cgen.fill(TANH_ERR_C, p=p, P=P, GENERATOR=cgen.GENERATOR)

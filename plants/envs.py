@@ -25,8 +25,11 @@ step; ``perturbed:TIER`` draws a different member per row at every reset of that
 """
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import torch
+import torch.nn.functional  # noqa: F401
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
@@ -161,6 +164,8 @@ class VibrationEnv(EnvBase):
             raise BadInput(f"random_tones must be >= 0, got {random_tones}")
         b = int(batch_size)
         super().__init__(batch_size=torch.Size([b]), device="cpu")
+        # mutable per-step state lives in a plain namespace: EnvBase.__setattr__ is slow
+        self._s = types.SimpleNamespace()
         self.plant_name, self.scenario_name = plant, scenario
         self.max_steps = int(max_steps)
         self.kind, self._plant_args = parse_plant_name(plant)
@@ -175,10 +180,10 @@ class VibrationEnv(EnvBase):
             self._taps = int(self.plant.taps)
             self._set_weights(torch.as_tensor(self.plant.weights, dtype=torch.float64))
             self._hist = torch.zeros(b, 2 * self._taps * 5, dtype=dtype)
-            self._pos = 0
+            self._s.pos = 0
         self._exc = _Exciter(self.scenario, b, self.fs_hz, random_tones, tuple(tone_amp_v))
-        self._obs = torch.zeros(b, OBS_DIM, dtype=dtype)
-        self._steps = torch.zeros(b, dtype=torch.int64)
+        self._s.obs = torch.zeros(b, OBS_DIM, dtype=dtype)
+        self._s.steps = torch.zeros(b, dtype=torch.int64)
         self._drive64 = np.zeros((b, 5))
         self._make_specs()
         self.set_seed(seed)
@@ -205,7 +210,8 @@ class VibrationEnv(EnvBase):
         # build explicitly: row index k*5 + i, column o  <- w[.., o, i, k]
         wf = w.permute(*range(w.ndim - 3), w.ndim - 1, w.ndim - 2, w.ndim - 3).reshape(*w.shape[:-3], n * 5, 4)
         self._shared = w.ndim == 3
-        self._wflat = wf.to(self._dtype).contiguous()
+        # stored transposed, (.., 4, N*5): F.linear(win, wT) is the fastest skinny product on CPU
+        self._wT = wf.transpose(-1, -2).to(self._dtype).contiguous()
 
     def _redraw(self, rows: np.ndarray) -> None:
         """perturbed:TIER: a fresh member for each row in ``rows`` (member seeds drawn from the env rng)."""
@@ -218,20 +224,20 @@ class VibrationEnv(EnvBase):
         seeds = self._rng.integers(0, 2**31 - 1, rows.size)
         for r, s in zip(rows, seeds):
             w = torch.as_tensor(perturb_weights(self._nominal, tier, int(s)))
-            self._wflat[r] = w.permute(2, 1, 0).reshape(self._taps * 5, 4).to(self._dtype)
+            self._wT[r] = w.permute(2, 1, 0).reshape(self._taps * 5, 4).t().to(self._dtype)
 
     def _plant_step(self, drive: torch.Tensor) -> torch.Tensor:
         """drive (B, 5) V -> sensors (B, 4) V (the env dtype)."""
         if self._torch_fir:
             n5 = self._taps * 5
-            self._pos = (self._pos - 1) % self._taps
-            p = self._pos * 5
+            self._s.pos = (self._s.pos - 1) % self._taps
+            p = self._s.pos * 5
             self._hist[:, p:p + 5] = drive
             self._hist[:, p + n5:p + n5 + 5] = drive
             win = self._hist[:, p:p + n5]
             if self._shared:
-                return win @ self._wflat
-            return torch.bmm(win.unsqueeze(1), self._wflat).squeeze(1)
+                return torch.nn.functional.linear(win, self._wT)
+            return torch.bmm(self._wT, win.unsqueeze(-1)).squeeze(-1)
         y = self.plant.step(drive.to(torch.float64).numpy())
         return torch.from_numpy(np.asarray(y)).to(self._dtype)
 
@@ -250,10 +256,10 @@ class VibrationEnv(EnvBase):
             else:
                 self.plant.reset(mask)
             self._exc.reset(mask, self._rng)
-            self._obs[torch.as_tensor(rows)] = 0
-            self._steps[torch.as_tensor(rows)] = 0
+            self._s.obs[torch.as_tensor(rows)] = 0
+            self._s.steps[torch.as_tensor(rows)] = 0
         false = torch.zeros(self._b, 1, dtype=torch.bool)
-        return TensorDict({"observation": self._obs.clone(), "step_count": self._steps.unsqueeze(-1).clone(),
+        return TensorDict({"observation": self._s.obs.clone(), "step_count": self._s.steps.unsqueeze(-1).clone(),
                            "done": false, "terminated": false.clone(), "truncated": false.clone()},
                           batch_size=self.batch_size)
 
@@ -268,12 +274,12 @@ class VibrationEnv(EnvBase):
         drive[:, 0] = torch.from_numpy(self._exc.next())
         drive[:, 1:] = act.clamp(-DRIVE_LIMIT_V, DRIVE_LIMIT_V)
         y = self._plant_step(drive)
-        obs = torch.cat([y, self._obs[:, :-N_SENSORS]], dim=1)
-        self._obs = obs
+        obs = torch.cat([y, self._s.obs[:, :-N_SENSORS]], dim=1)
+        self._s.obs = obs
         reward = -(y * y).sum(-1, keepdim=True)
-        self._steps += 1
-        trunc = (self._steps >= self.max_steps).unsqueeze(-1)
-        return TensorDict({"observation": obs, "step_count": self._steps.unsqueeze(-1).clone(), "reward": reward,
+        self._s.steps += 1
+        trunc = (self._s.steps >= self.max_steps).unsqueeze(-1)
+        return TensorDict({"observation": obs, "step_count": self._s.steps.unsqueeze(-1).clone(), "reward": reward,
                            "done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()},
                           batch_size=self.batch_size)
 

@@ -5,9 +5,16 @@ Weights have shape (4 outputs, 5 inputs, N taps) for one plant shared by the bat
 are volts as recorded on the rig. A plant file (``avcbench identify --out``) is an ``.npz`` holding
 ``weights`` (4, 5, N), ``fs_hz``, ``method`` and ``note`` (the command that made it).
 
-Stepping keeps a time-major history of the drives, newest first, in a buffer of 2N rows: each new
-sample is written at ``pos`` and ``pos + N`` so the last N samples are always one contiguous window,
-and one matrix product (B, 5N) @ (5N, 4) gives the outputs (no roll, no copy).
+Stepping keeps a time-major history of the drives, newest first: a buffer of ``RING_TAPS * N`` samples
+x ``5`` inputs rows by B columns (``_buf``, shape (R*5, B)). Each step writes one new sample (5 rows)
+just above the current window and moves the window up by one sample, so the last N samples are always
+one contiguous block of 5N rows; when the window reaches the top of the buffer the newest N-1 samples
+are copied to the bottom (once every R-N+1 steps). The outputs are then one matrix product
+(4, 5N) @ (5N, B) for shared weights, or one per-column contraction for per-row weights. The product
+is split into column chunks small enough (``_gemm_cols``) that OpenBLAS runs each on one thread:
+on a shared 2-core machine its multi-threaded path for these skinny products was 10-30x slower than
+one thread (measured; see ``bench/perf.py``). Numerics are those of the direct convolution sum (the
+tests compare stepping with ``np.convolve`` per path to 1e-12).
 """
 from __future__ import annotations
 
@@ -20,6 +27,8 @@ from plants.errors import BadInput
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 SHIPPED_PLANT = DATA_DIR / "fir_plant.npz"
+RING_TAPS = 6  # history buffer length in filter lengths (one block copy every 5N+1 steps)
+_OPENBLAS_SINGLE_THREAD_MNK = 4 * 65536  # OpenBLAS gemm runs one thread at or below this m*n*k
 
 
 class FIRPlant(Plant):
@@ -46,55 +55,82 @@ class FIRPlant(Plant):
         self.shared = shared
         self.weights = w  # float64 master copy
         self.taps = n = w.shape[-1]
-        # (.., 4, 5, N) -> (.., N*5, 4) with row index k*5 + i matching the history layout
-        wf = np.moveaxis(w, (-1, -3), (-3, -1)).reshape(*w.shape[:-3], n * N_INPUTS, N_OUTPUTS)
-        self._wflat = np.ascontiguousarray(wf, dtype=self.dtype)
-        self._hist = np.zeros((b, 2 * n * N_INPUTS), dtype=self.dtype)
-        self._pos = 0
+        self._k = k = n * N_INPUTS  # rows of one window: index lag*5 + input
+        # (.., 4, 5, N) -> (.., 4, N*5) with column index lag*5 + i matching the history layout
+        wt = np.swapaxes(w, -1, -2).reshape(*w.shape[:-2], k)  # (.., 4, 5N)
+        if shared:
+            self._wt = np.ascontiguousarray(wt, dtype=self.dtype)                        # (4, 5N)
+        else:
+            self._wt = np.ascontiguousarray(np.moveaxis(wt, 0, -1).swapaxes(0, 1), dtype=self.dtype)  # (5N, 4, B)
+        # one-thread OpenBLAS: m*n*k of each product at most 4 * 65536 (its multi-thread threshold)
+        cols = max(8, _OPENBLAS_SINGLE_THREAD_MNK // (N_OUTPUTS * k))
+        self._chunks = [slice(c, min(c + cols, b)) for c in range(0, b, cols)]
+        self._rows = RING_TAPS * n * N_INPUTS
+        self._buf = np.zeros((self._rows, b), dtype=self.dtype)
+        self._p = self._rows - k  # row of the newest sample; the window is _buf[_p:_p + 5N]
 
     # -- stepping ----------------------------------------------------------------------------
     def reset(self, mask=None) -> None:
         if mask is None:
-            self._hist[:] = 0
+            self._buf[:] = 0
         else:
-            self._hist[np.asarray(mask)] = 0
+            mask = np.asarray(mask)
+            self._buf[:, mask.reshape(-1) if mask.dtype == bool else mask] = 0
 
     def window(self) -> np.ndarray:
         """(B, N*5) view of the drive history, newest first: [x0..x4 at lag 0, x0..x4 at lag 1, ...]."""
-        p = self._pos * N_INPUTS
-        return self._hist[:, p:p + self.taps * N_INPUTS]
+        return self._buf[self._p:self._p + self._k].T
+
+    def _wrap(self) -> int:
+        """Copy the newest N-1 samples to the bottom of the buffer; return the new write row."""
+        keep = self._k - N_INPUTS
+        self._buf[self._rows - keep:] = self._buf[:keep]
+        return self._rows - keep - N_INPUTS
 
     def step(self, drive_v: np.ndarray) -> np.ndarray:
-        n5 = self.taps * N_INPUTS
-        self._pos = (self._pos - 1) % self.taps
-        p = self._pos * N_INPUTS
-        drive = np.asarray(drive_v, dtype=self.dtype).reshape(self.batch_size, N_INPUTS)
-        self._hist[:, p:p + N_INPUTS] = drive
-        self._hist[:, p + n5:p + n5 + N_INPUTS] = drive
-        win = self._hist[:, p:p + n5]
-        if self.shared:
-            return win @ self._wflat
-        return np.einsum("bk,bko->bo", win, self._wflat)
+        """Apply drives x0..x4 (B, 5) V for one sample; return sensors d1..d4 (B, 4) V (a new array;
+        its memory is column-major, i.e. the transpose of a (4, B) array)."""
+        d = np.asarray(drive_v)
+        if d.shape != (self.batch_size, N_INPUTS):
+            d = d.reshape(self.batch_size, N_INPUTS)
+        p = self._p - N_INPUTS
+        if p < 0:
+            p = self._wrap()
+        self._p = p
+        buf = self._buf
+        buf[p:p + N_INPUTS] = d.T
+        win = buf[p:p + self._k]
+        if not self.shared:
+            return np.einsum("kb,kob->ob", win, self._wt).T
+        if len(self._chunks) == 1:
+            return (self._wt @ win).T
+        out = np.empty((N_OUTPUTS, self.batch_size), dtype=self.dtype)
+        wt = self._wt
+        for sl in self._chunks:
+            np.matmul(wt, win[:, sl], out=out[:, sl])
+        return out.T
 
     def simulate(self, drive_v: np.ndarray) -> np.ndarray:
-        """Open-loop run from the current state by FFT convolution (exact, fast). (B, T, 5) -> (B, T, 4)."""
-        from scipy.signal import fftconvolve
-
+        """Open-loop run from the current state by FFT convolution (exact to rounding, fast).
+        Drives (B, T, 5) V -> sensors (B, T, 4) V; the state advances as if stepped T times."""
         drive = np.asarray(drive_v, dtype=np.float64)
         b, t, _ = drive.shape
-        n = self.taps
-        past = self.window().reshape(self.batch_size, n, N_INPUTS)[:, ::-1]  # oldest first
-        full = np.concatenate([np.broadcast_to(past, (b, n, N_INPUTS)), drive], axis=1)  # (B, N+T, 5)
-        w = self.weights if not self.shared else self.weights[None]
-        # y[b, n, o] = sum_i (full[b, :, i] * w[b, o, i, :])
-        y = fftconvolve(full[:, None, :, :], np.moveaxis(w, -1, -2)[:, :, :, :], axes=2)
-        y = y[:, :, n:n + t, :].sum(axis=-1)  # (B, 4, T)
-        out = np.moveaxis(y, 1, 2).astype(self.dtype)
-        # advance the state as if stepped
-        hist = full[:, -n:][:, ::-1].reshape(b, n * N_INPUTS)
-        self._pos = 0
-        self._hist[:, :n * N_INPUTS] = hist
-        self._hist[:, n * N_INPUTS:] = hist
+        if b != self.batch_size:
+            raise ValueError(f"simulate: drive batch {b} != plant batch {self.batch_size}")
+        n, k = self.taps, self._k
+        past = self.window().reshape(b, n, N_INPUTS)[:, ::-1]  # oldest first
+        full = np.concatenate([past.astype(np.float64), drive], axis=1)  # (B, N+T, 5)
+        w = self.weights if not self.shared else self.weights[None]   # (B|1, 4, 5, N)
+        nfft = 1 << int(np.ceil(np.log2(n + t + n)))
+        xf = np.fft.rfft(full, n=nfft, axis=1)                        # (B, F, 5)
+        wf = np.fft.rfft(w, n=nfft, axis=-1)                          # (B|1, 4, 5, F)
+        yf = np.einsum("bfi,boif->bfo", xf, wf)
+        y = np.fft.irfft(yf, n=nfft, axis=1)[:, n:n + t]              # (B, T, 4)
+        out = np.ascontiguousarray(y, dtype=self.dtype)
+        # advance the state as if stepped: the newest N samples, newest first, at the top
+        hist = full[:, -n:][:, ::-1].reshape(b, k)
+        self._p = self._rows - k
+        self._buf[self._p:] = hist.T
         return out
 
     # -- analysis ----------------------------------------------------------------------------

@@ -39,8 +39,8 @@ def _drive(rng: np.random.Generator, T: int, colored: bool) -> np.ndarray:
 def _duffing_outputs(rng, drive: np.ndarray, k3: float) -> np.ndarray:
     """One Duffing-like oscillator per output, discretised: x[k+1] = A x[k] + B (f[k] - k3 y[k]^3),
     y = C x, with f the output's linear drive (T,). Returns y (T,)."""
-    w0 = rng.uniform(0.2, 0.5)
-    zeta = rng.uniform(0.1, 0.2)
+    w0 = rng.uniform(0.3, 0.5)
+    zeta = rng.uniform(0.3, 0.4)
     A, B, C, _, _ = scipy.signal.cont2discrete((np.array([[0, 1], [-w0 * w0, -2 * zeta * w0]]),
                                                 np.array([[0], [1.0]]), np.array([[1.0, 0]]), np.zeros((1, 1))),
                                                1.0, method="zoh")

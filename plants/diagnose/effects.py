@@ -72,32 +72,58 @@ def delay_candidate(fitter: Fitter, blocks: list[Block], i: int, taps: int, extr
     return Candidate("delay", others + [new], {"samples": onset}, input=i, related_tests=("xcorr", "coherence"))
 
 
-def resonance_candidate(fitter: Fitter, blocks: list[Block], i: int, residual_est: np.ndarray) -> Candidate | None:
-    """Frequency from the coherence of the estimation residual with input i, then damping and frequency
-    by least squares on the estimation part (a grid, then a bounded refinement)."""
+def n_est_pow2(n: int) -> int:
+    """Largest power of two not above n / 8 (at least 32): a Welch segment length."""
+    return int(2 ** int(np.floor(np.log2(max(32, n // 8)))))
+
+
+def _long_response(fitter: Fitter, blocks: list[Block], i: int, ntaps: int) -> tuple[Block, Model] | None:
+    """Refit with input i's linear FIR stretched to ``ntaps`` lags; returns the long block and model."""
+    lin = _lin_block(blocks, i)
+    if lin is None:
+        return None
+    others = [b for b in blocks if b is not lin]
+    long_b = replace(lin, start=0, ntaps=ntaps)
+    return long_b, fitter.fit(others + [long_b])
+
+
+def resonance_candidate(fitter: Fitter, blocks: list[Block], i: int, taps: int, extra: int) -> Candidate | None:
+    """A mode whose response outlasts the FIR window: its frequency is the spectral peak of the part of
+    a longer impulse response of input i (taps + extra lags) beyond the window; then damping and
+    frequency by least squares on the estimation part (a grid, then a bounded refinement)."""
     rec = fitter.rec
-    u = rec.U[rec.est, i]
-    n = u.shape[0]
-    nper = int(min(2048, 2 ** int(np.floor(np.log2(max(32, n // 8))))))
-    coh = np.zeros(nper // 2 + 1)
-    for o in range(residual_est.shape[1]):
-        f, c = scipy.signal.coherence(residual_est[:, o], u, rec.fs_hz, window="hann", nperseg=nper)
-        coh += c
-    coh[0] = 0
-    k = int(np.argmax(coh[:-1]))
+    got = _long_response(fitter, blocks, i, taps + extra)
+    if got is None:
+        return None
+    long_b, model = got
+    nfft = 1 << int(np.ceil(np.log2(16 * extra)))
+    spec = np.zeros(nfft // 2 + 1)
+    for o in range(rec.Y.shape[1]):
+        h = model.coefs[o].get(long_b.key)
+        if h is None:
+            continue
+        tail = h[taps:]
+        if np.any(tail):
+            spec += np.abs(np.fft.rfft(tail, nfft)) ** 2 / np.sum(h * h)
+    # weight by the input's spectrum: the output power the missing tail produces (where the input
+    # has little power, the long FIR is poorly determined and its tail is noise)
+    fu, pu = scipy.signal.welch(rec.U[rec.est, i], rec.fs_hz, nperseg=min(1024, n_est_pow2(rec.n_est)))
+    spec = spec * np.interp(np.fft.rfftfreq(nfft, 1 / rec.fs_hz), fu, pu)
+    spec[0] = 0
+    k = int(np.argmax(spec[:-1]))
     if k == 0:
         return None
-    f0 = float(f[k])
-    df = rec.fs_hz / nper
+    f0 = float(k * rec.fs_hz / nfft)
+    df = rec.fs_hz / (4 * extra)
 
     def cost(fz):
         fr, lz = fz
         return fitter.sse(blocks, Block("resonator", inp=i, freq_hz=float(fr), damping=float(10 ** lz)))
 
-    grid = [(f0 + d * df, lz) for d in (-0.5, 0.0, 0.5) for lz in np.linspace(-3.3, -0.7, 9)]
+    grid = [(f0 + d * df, lz) for d in (-0.5, 0.0, 0.5) for lz in np.linspace(-3.3, -0.7, 7)]
     best = min(grid, key=cost)
     res = scipy.optimize.minimize(cost, np.array(best), method="Nelder-Mead",
-                                  options={"xatol": 1e-3, "fatol": 1e-7, "maxfev": 40,
+                                  options={"xatol": 1e-3, "fatol": 1e-7, "maxfev": 60,
                                            "initial_simplex": [best, (best[0] + df / 4, best[1]),
                                                                (best[0], best[1] + 0.15)]})
     fr, lz = (res.x if res.fun < cost(best) else best)
@@ -182,8 +208,13 @@ def tone_candidate(fitter: Fitter, blocks: list[Block], residual_est: np.ndarray
     f0 = float(freqs[k])
     step = rec.fs_hz / nfft
 
-    def cost(fr):
-        return fitter.sse(blocks, Block("tone", freq_hz=float(fr)))
+    n_idx = np.arange(n) / rec.fs_hz
+    r_all = residual_est - residual_est.mean(axis=0)
+
+    def cost(fr):  # residual power left after removing the sine of frequency fr from every output
+        A = np.column_stack([np.sin(2 * np.pi * fr * n_idx), np.cos(2 * np.pi * fr * n_idx)])
+        coef, *_ = np.linalg.lstsq(A, r_all, rcond=None)
+        return float(np.sum((r_all - A @ coef) ** 2 / np.sum(r_all ** 2, axis=0)))
 
     r = scipy.optimize.minimize_scalar(cost, bounds=(f0 - 2 * step, f0 + 2 * step), method="bounded",
                                        options={"xatol": step / 200})

@@ -107,8 +107,7 @@ class Block:
             s = _transform(self.base, self.how)
         else:
             raise ValueError(self.kind)
-        if self.how == "sq" or self.kind == "static":
-            s = s - s[rec.est].mean()
+        # powers keep their mean: an even nonlinearity's DC shift is part of the effect
         if self.kind == "resonator":
             w0 = 2 * np.pi * self.freq_hz / rec.fs_hz
             r = np.exp(-self.damping * w0)
@@ -278,7 +277,7 @@ def _simulate_feedback(rec: Record, o: int, rows: slice, drive: np.ndarray, fb, 
     funcs = []
     for b, th in fb:
         raw = _transform(meas, b.how)
-        mean = raw[est].mean() if b.how == "sq" else 0.0
+        mean = 0.0
         rms = float(np.sqrt(np.mean((raw[est] - mean) ** 2))) or 1.0
         w = np.zeros(L)
         w[: b.ntaps] = th

@@ -102,18 +102,8 @@ def diagnose_record(rec: Record, taps: int = 50, alpha: float = 0.01, max_effect
         est_pred = model.predict(fitter, rec.est, simulate=False)
         resid_est = rec.Y[rec.est] - est_pred
         base = np.concatenate([est_pred, model.predict(fitter, val)], axis=0)
-        cands: list[fx.Candidate | None] = []
-        for i in range(n_in):
-            cands.append(fx.delay_candidate(fitter, cur, i, taps, delay_lags))
-            cands.append(fx.resonance_candidate(fitter, cur, i, resid_est))
-            cands.append(fx.saturation_candidate(fitter, cur, i))
-            cands.append(fx.input_power_candidate(cur, i, "cubic"))
-            cands.append(fx.input_power_candidate(cur, i, "even"))
-        for kind in ("cubic", "even"):
-            cands.append(fx.output_power_candidate(cur, base - rec.baseline, kind, k_step))
-            cands.append(fx.feedback_power_candidate(cur, n_out, taps, kind))
-        cands.append(fx.tone_candidate(fitter, cur, resid_est))
-        cands.append(fx.offset_candidate(cur))
+        cands = _candidates(fitter, cur, significant, n_in, n_out, taps, delay_lags, resid_est,
+                            base - rec.baseline, k_step)
         cands = [c for c in cands if c is not None and (c.kind in ("tone", "resonance")
                  or (c.kind, c.input, c.params.get("where")) not in kinds_used)]
         z_crit = float(scipy.stats.norm.isf(alpha / max(1, len(cands))))
@@ -186,6 +176,59 @@ def diagnose_record(rec: Record, taps: int = 50, alpha: float = 0.01, max_effect
         "effects": added,
     }
     return Diagnosis(doc, steps, rec, fitter)
+
+
+# which tests point at which candidate (per input: the test must concern that input)
+_INPUT_TRIGGERS = {
+    "delay": ("xcorr", "coherence"),
+    "resonance": ("xcorr", "coherence", "line"),
+    "saturation": ("amplitude_variance", "input_cube"),
+    "cubic": ("input_cube", "amplitude_variance"),
+    "even": ("input_square",),
+}
+_OUTPUT_TRIGGERS = {
+    "cubic": ("prediction_cube", "output_cube", "input_cube", "amplitude_variance"),
+    "even": ("prediction_square", "output_square", "input_square"),
+    "tone": ("line",),
+    "offset": ("mean", "drift"),
+}
+
+
+def _candidates(fitter, cur, significant, n_in, n_out, taps, delay_lags, resid_est, base, k_step):
+    """The candidate effects that the significant tests point at; every candidate when only the
+    unspecific whiteness test fired."""
+    names = {t.name for t in significant}
+    specific = names - {"whiteness"}
+
+    def wanted_input(kind, i):
+        if not specific:
+            return True
+        return any(t.name in _INPUT_TRIGGERS[kind] and (t.input is None or t.input == i) for t in significant)
+
+    def wanted_output(kind):
+        return not specific or bool(names & set(_OUTPUT_TRIGGERS[kind]))
+
+    cands = []
+    for i in range(n_in):
+        if wanted_input("delay", i):
+            cands.append(fx.delay_candidate(fitter, cur, i, taps, delay_lags))
+        if wanted_input("resonance", i):
+            cands.append(fx.resonance_candidate(fitter, cur, i, taps, delay_lags))
+        if wanted_input("saturation", i):
+            cands.append(fx.saturation_candidate(fitter, cur, i))
+        if wanted_input("cubic", i):
+            cands.append(fx.input_power_candidate(cur, i, "cubic"))
+        if wanted_input("even", i):
+            cands.append(fx.input_power_candidate(cur, i, "even"))
+    for kind in ("cubic", "even"):
+        if wanted_output(kind):
+            cands.append(fx.output_power_candidate(cur, base, kind, k_step))
+            cands.append(fx.feedback_power_candidate(cur, n_out, taps, kind))
+    if wanted_output("tone"):
+        cands.append(fx.tone_candidate(fitter, cur, resid_est))
+    if wanted_output("offset"):
+        cands.append(fx.offset_candidate(cur))
+    return cands
 
 
 def diagnose(measurement: Measurement, taps: int = 50, *, baseline_prediction: np.ndarray | None = None,

@@ -1,0 +1,111 @@
+"""``fxlms-fb``: feedback FxLMS by internal model control (sensors only, the fair rival of DDPG).
+
+The reference is synthesised from the sensors: the estimated disturbance
+d^(n-1) = y(n-1) - sum_m s^[m] u(n-1-m), the sensor sample minus what the secondary-path
+estimate s^ (the design model's x1..x4 -> d1..d4 taps) says the actuators put there, using the
+drives as applied (clipped to +-2 V). The four channels of d^ are the references of a
+multichannel FxLMS (``agents.fxlms.FxLMSCore``, 4 references x 4 actuators x ``taps``), whose
+filters therefore learn to *predict* the disturbance one sample ahead and cancel it:
+u(n) = sum_k sum_i w[k, i, :] d^_i(n-1-k). With a perfect model the loop is exactly the
+feed-forward problem on d^; with a mismatched model (``rig``) it is a feedback loop whose
+stability the divergence guard watches.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller, DesignContext
+from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
+from agents.linear_models import History
+
+FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.005, taps=16, leakage=1e-6, reference="all")
+REFERENCES = ("all", "sum", "d1", "d2", "d3", "d4")
+
+
+class FeedbackFxLMS(Controller):
+    """Feedback (IMC) multichannel NFxLMS on the estimated disturbance of all four sensors.
+
+    Given: ``ctx.model``'s secondary paths only (or ``secondary_path`` (4, 4, N)). Options as
+    ``fxlms`` with defaults ``mu`` 0.005, ``taps`` 16 (per reference channel), ``leakage`` 1e-6,
+    ``normalised`` True, ``eps`` 1e-6 V^2, ``coef_limit`` 1e3, ``error_limit_v`` 20 V.
+    ``info()``: {"diverged", "diverged_rows", "adapting", "max_abs_coef"}."""
+
+    name = "fxlms-fb"
+    uses_reference = False
+
+    def __init__(self, ctx: DesignContext | None = None, secondary_path=None):
+        ctx = ctx or DesignContext()
+        from agents.linear_models import parse_options, require
+
+        ref = parse_options(self.name, ctx.options, FB_DEFAULTS)["reference"]
+        require(ref in REFERENCES, f"{self.name}: option reference={ref!r}; accepted: {', '.join(REFERENCES)}")
+        self.reference = ref
+        self._ref_mix = (np.eye(N_SENSORS) if ref == "all" else np.ones((N_SENSORS, 1)) / N_SENSORS
+                         if ref == "sum" else np.eye(N_SENSORS)[:, [int(ref[1]) - 1]])   # (4, n_ref)
+        self.options, self.core = _core_from_ctx(self.name, ctx, FB_DEFAULTS, secondary_path,
+                                                 n_ref=self._ref_mix.shape[1])
+        s = self.core.s_hat                                           # (4j, 4a, N)
+        self.n_sec = s.shape[2]
+        # s_model[(m, a), j] = s[j, a, m]: y^_u(n) = u-window (B, N*4) @ s_model
+        self._s_model = np.ascontiguousarray(np.transpose(s, (2, 1, 0)).reshape(-1, N_SENSORS))
+        self.reset(ctx.batch_size)
+
+    def reset(self, batch_size: int) -> None:
+        self.core.reset(batch_size)
+        self.u_hist = History(batch_size, self.n_sec, (N_ACTUATORS,))
+
+    def freeze(self, frozen: bool = True) -> None:
+        self.core.adapting = not frozen
+
+    def disturbance_estimate(self, sensors_v: np.ndarray) -> np.ndarray:
+        """d^(n-1) = y(n-1) - S^ u up to n-1, (B, 4) V."""
+        b = sensors_v.shape[0]
+        return sensors_v - self.u_hist.window().reshape(b, -1) @ self._s_model
+
+    def step(self, sensors_v, reference_v=None):
+        y = np.asarray(sensors_v, dtype=np.float64)
+        self.core.adapt(y)
+        d_hat = self.disturbance_estimate(y)
+        self.core.push_reference(d_hat if self.reference == "all" else d_hat @ self._ref_mix)
+        u = self.core.output()
+        self.u_hist.push(np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V))
+        return u
+
+    def info(self) -> dict:
+        c = self.core
+        return {"diverged": bool(c.diverged.any()), "diverged_rows": int(c.diverged.sum()),
+                "adapting": bool(c.adapting), "max_abs_coef": float(c.max_abs_coef),
+                "options": dict(self.options)}
+
+    def frozen_filters(self) -> np.ndarray:
+        """Control filters (B, 4 actuators, 4 reference channels, taps):
+        u_a(n) = sum_i sum_k f[a, i, k] d^_i(n-1-k)."""
+        return np.transpose(self.core.filters(), (0, 3, 2, 1))
+
+    def frozen_state_space(self, row: int = 0):
+        """(A, B, C, D) of the frozen controller of batch row ``row`` (the drives assumed unclipped):
+        input y(n-1) (4), output u(n) (4). State q(n) = [u(n-1), ..., u(n-N) (4N), d^(n-2), ...,
+        d^(n-taps) (4(taps-1))]."""
+        f = self.frozen_filters()[row]                         # (4a, 4i, L)
+        s = self.core.s_hat                                   # (4j, 4a, N)
+        n_sec, taps = self.n_sec, f.shape[2]
+        nu, nd = N_ACTUATORS * n_sec, N_SENSORS * (taps - 1)
+        # d^(n-1) = y - Su q_u,  Su[j, (m, a)] = s[j, a, m]
+        su = np.transpose(s, (0, 2, 1)).reshape(N_SENSORS, nu)
+        f0 = f[:, :, 0]                                        # (4a, 4i)
+        fd = np.transpose(f[:, :, 1:], (0, 2, 1)).reshape(N_ACTUATORS, nd)  # columns (k-1, i)
+        c = np.hstack([-f0 @ su, fd])
+        d = f0.copy()
+        n = nu + nd
+        a = np.zeros((n, n))
+        b = np.zeros((n, N_SENSORS))
+        # q_u shift: new u(n) on top, then u(n-1).. moved down by 4
+        a[:N_ACTUATORS, :] = c
+        b[:N_ACTUATORS, :] = d
+        a[N_ACTUATORS:nu, :nu - N_ACTUATORS] = np.eye(nu - N_ACTUATORS)
+        if nd:
+            # q_d shift: d^(n-1) = y - su q_u on top
+            a[nu:nu + N_SENSORS, :nu] = -su
+            b[nu:nu + N_SENSORS, :] = np.eye(N_SENSORS)
+            a[nu + N_SENSORS:, nu:n - N_SENSORS] = np.eye(nd - N_SENSORS)
+        return a, b, c, d

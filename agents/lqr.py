@@ -1,0 +1,330 @@
+"""``lqr`` (full plant state; simulation only) and ``lqg`` (sensors only), designed with python-control.
+
+Model. The plant in standard form, state p(n) before sample n's drives v(n) = [x0(n), u(n)]:
+    p(n+1) = Ap p + Bp v,   y(n) = Cp p + Dp v.
+For an FIR plant (taps (4, 5, N)) the state is the input history, p(n) = [v(n-1), ..., v(n-N+1)]
+(5(N-1) states; an exact realisation, sparse, no reduction needed); for a state-space plant
+(``ode``: x(n+1) = A x + B v, y = C x(n+1) + D v) it is Ap = A, Bp = B, Cp = C A, Dp = C B + D.
+
+Internal model of the 50-60 Hz disturbance: the exciter drive x0 is the output of an all-pole
+resonator model, x0(n) = sum_i a_i x0(n-i) + w(n), with state h(n) = [x0(n), ..., x0(n-q+1)].
+``disturbance="band"`` (default) takes the poles of the 4th-order Butterworth 50-60 Hz band-pass
+(the noise scenario's generator and the RL training signal: 8 damped resonator poles across the
+band); ``disturbance="scenario"`` puts resonators of radius ``resonator_radius`` at the scenario's
+tones (band model for non-tonal scenarios). The augmented state z = [p; h]:
+    z(n+1) = A z + B u,  y = C z + D u,  A = [[Ap, Bp0 e0'], [0, Ah]], B = [Bpu; 0],
+    C = [Cp, Dp0 e0'], D = Dpu.
+
+Weights: J = sum_n ||y(n)||^2 + ``effort_weight`` ||u(n)||^2 (V^2), i.e. Q = C'C, R = D'D +
+effort_weight I, N = C'D (``control.dlqr`` with the cross term). The default effort_weight 0.1
+keeps the drives inside the +-2 V limit on sim1 (clipping only in the start-up transient): with
+1e-2 or less the gain chases the identified model's large out-of-band gains, the drives sit on
+the limit and the loop is lost (measured on fir/sim1).
+
+- ``LQR``: u(n) = -K z(n), z known exactly: the plant state is simulated inside the controller
+  from the true plant (``ctx.plant``) and the drives it applies (clipped as the loop clips), and
+  h(n) comes from the reference x0 (``uses_reference``). Plants whose state cannot be known (the
+  noisy, nonlinear ``rig``) are refused.
+- ``LQG``: the same gain on the state predicted by a steady-state Kalman filter (``control.dlqe``)
+  on the *design model* (``ctx.model``, FIR), driven by the four sensors only:
+  z^(n) = A z^(n-1) + B u(n-1) + L (y(n-1) - C z^(n-1) - D u(n-1)), u(n) = -K z^(n).
+  Process noise: w with variance that gives x0 the RMS ``disturbance_rms_v``; sensor noise
+  ``sensor_noise_v`` (white, per sensor).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller, DesignContext
+from agents.linear_models import design_weights, parse_options, require
+
+LQ_DEFAULTS = {
+    "effort_weight": 0.1,        # rho in J = sum ||y||^2 + rho ||u||^2
+    "disturbance": "band",       # "band" | "scenario": the internal model of x0
+    "resonator_radius": 0.9995,  # pole radius of the scenario resonators
+    "band_lo_hz": 50.0,
+    "band_hi_hz": 60.0,
+    "sensor_noise_v": 1e-3,      # LQG: sensor noise RMS assumed by the Kalman filter
+    "disturbance_rms_v": 0.3,    # LQG: RMS of x0 assumed by the Kalman filter
+}
+DISTURBANCES = ("band", "scenario")
+
+
+# -- models ---------------------------------------------------------------------------------------------
+def fir_realisation(weights: np.ndarray):
+    """Exact shift-register realisation of FIR taps (4, 5, N): (Ap sparse, Bp, Cp, Dp), inputs v = [x0, u].
+
+    State p(n) = [v(n-1), ..., v(n-N+1)] (row index (k-1)*5 + i)."""
+    w = np.asarray(weights, dtype=np.float64)
+    n_out, n_in, taps = w.shape
+    n = n_in * max(taps - 1, 1)
+    ap = sp.eye(n, n, k=-n_in, format="csr") if taps > 1 else sp.csr_matrix((n, n))
+    bp = np.zeros((n, n_in))
+    bp[:n_in, :] = np.eye(n_in)
+    cp = np.zeros((n_out, n))
+    if taps > 1:
+        cp[:, :] = np.transpose(w[:, :, 1:], (0, 2, 1)).reshape(n_out, -1)
+    dp = w[:, :, 0].copy()
+    return ap, bp, cp, dp
+
+
+def statespace_realisation(plant):
+    """(Ap, Bp, Cp, Dp) in the standard form of a ``StateSpacePlant`` (y = C x(n+1) + D v)."""
+    a, b, c, d = plant.a, plant.b, plant.c, plant.d
+    return sp.csr_matrix(a), b.copy(), c @ a, c @ b + d
+
+
+def resonator_ar(freqs_hz, radius: float, fs_hz: float) -> np.ndarray:
+    """AR coefficients a (q,) of x(n) = sum_i a_i x(n-i) + w with poles radius*exp(+-j 2 pi f / fs)."""
+    poles = []
+    for f in freqs_hz:
+        z = radius * np.exp(2j * np.pi * f / fs_hz)
+        poles += [z, np.conj(z)]
+    den = np.real(np.poly(poles))
+    return -den[1:]
+
+
+def band_ar(lo_hz: float, hi_hz: float, fs_hz: float) -> np.ndarray:
+    """AR coefficients from the poles of the 4th-order Butterworth band-pass (the noise generator)."""
+    from scipy.signal import butter
+
+    _, den = butter(4, [lo_hz, hi_hz], btype="bandpass", fs=fs_hz)
+    den = den / den[0]
+    return -den[1:]
+
+
+def ar_companion(a: np.ndarray):
+    """Companion form of the AR model on h(n) = [x(n), ..., x(n-q+1)]: h(n+1) = Ah h + e0 w(n+1)."""
+    q = len(a)
+    ah = np.zeros((q, q))
+    ah[0, :] = a
+    ah[1:, :-1] = np.eye(q - 1)
+    return ah
+
+
+def augment(ap, bp, cp, dp, ah):
+    """Augmented (A sparse, B, C, D, G) of the plant with the x0 model; G the process-noise input."""
+    n, q = ap.shape[0], ah.shape[0]
+    e0 = np.zeros((1, q))
+    e0[0, 0] = 1.0
+    a = sp.bmat([[ap, sp.csr_matrix(bp[:, :1] @ e0)], [None, sp.csr_matrix(ah)]], format="csr")
+    b = np.vstack([bp[:, 1:], np.zeros((q, N_ACTUATORS))])
+    c = np.hstack([cp, dp[:, :1] @ e0])
+    d = dp[:, 1:].copy()
+    g = np.zeros((n + q, 1))
+    g[n, 0] = 1.0
+    return a, b, c, d, g
+
+
+def lq_gain(a, b, c, d, effort_weight: float):
+    """LQR gain K (4, nz) of J = sum ||C z + D u||^2 + rho ||u||^2 via ``control.dlqr``; (K, P, eig)."""
+    import control
+
+    ad = a.toarray() if sp.issparse(a) else np.asarray(a)
+    q = c.T @ c
+    r = d.T @ d + effort_weight * np.eye(d.shape[1])
+    nn = c.T @ d
+    k, p, e = control.dlqr(ad, b, q, r, nn)
+    return np.asarray(k), np.asarray(p), np.asarray(e)
+
+
+def kalman_gain(a, c, g, qn: float, rn: float):
+    """Steady-state predictor gain L (nz, 4) of the Kalman filter via ``control.dlqe``; (L, P, eig)."""
+    import control
+
+    ad = a.toarray() if sp.issparse(a) else np.asarray(a)
+    l, p, e = control.dlqe(ad, g, c, np.array([[qn]]), rn * np.eye(c.shape[0]))
+    return np.asarray(l), np.asarray(p), np.asarray(e)
+
+
+def ar_output_variance(a: np.ndarray, n: int = 20000) -> float:
+    """Variance of the AR process per unit driving-noise variance (from its impulse response)."""
+    from scipy.signal import lfilter
+
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    h = lfilter([1.0], np.concatenate([[1.0], -a]), imp)
+    return float(h @ h)
+
+
+def _disturbance_ar(name: str, opts: dict, ctx: DesignContext):
+    require(opts["disturbance"] in DISTURBANCES,
+            f"{name}: option disturbance={opts['disturbance']!r}; accepted: {', '.join(DISTURBANCES)}")
+    require(0 < opts["resonator_radius"] < 1, f"{name}: option resonator_radius must lie in (0, 1)")
+    require(0 < opts["band_lo_hz"] < opts["band_hi_hz"] < ctx.fs_hz / 2,
+            f"{name}: options band_lo_hz < band_hi_hz must lie in (0, fs/2)")
+    require(opts["effort_weight"] > 0, f"{name}: option effort_weight must be > 0")
+    if opts["disturbance"] == "scenario":
+        from plants.scenarios import make_scenario
+
+        scen = make_scenario(ctx.scenario, ctx.fs_hz)
+        if scen.tonal:
+            return resonator_ar(scen.tones_hz, opts["resonator_radius"], ctx.fs_hz), f"resonators at {list(scen.tones_hz)} Hz"
+    return band_ar(opts["band_lo_hz"], opts["band_hi_hz"], ctx.fs_hz), \
+        f"Butterworth {opts['band_lo_hz']:g}-{opts['band_hi_hz']:g} Hz band poles"
+
+
+def _check_model_stable(name: str, ap) -> None:
+    ad = ap.toarray() if sp.issparse(ap) else np.asarray(ap)
+    if ad.size:
+        rho = float(np.max(np.abs(np.linalg.eigvals(ad))))
+        require(rho < 1.0, f"{name}: the plant model is unstable (spectral radius {rho:.4f} >= 1); "
+                           "LQ design needs a stable model")
+
+
+class _LQBase(Controller):
+    def _design(self, ap, bp, cp, dp):
+        opts = self.options
+        _check_model_stable(self.name, ap)
+        a_ar, self.disturbance_model = _disturbance_ar(self.name, opts, self.ctx)
+        ah = ar_companion(a_ar)
+        self.ar = a_ar
+        self.a, self.b, self.c, self.d, self.g = augment(ap, bp, cp, dp, ah)
+        self.n_plant = ap.shape[0]
+        self.k, self.p_lqr, self.eig_lqr = lq_gain(self.a, self.b, self.c, self.d, opts["effort_weight"])
+        self._kt = np.ascontiguousarray(self.k.T)
+        self._bt = np.ascontiguousarray(self.b.T)
+        self.spectral_radius = float(np.max(np.abs(self.eig_lqr)))
+
+    def info(self) -> dict:
+        return {"spectral_radius_closed_loop": self.spectral_radius, "states": int(self.a.shape[0]),
+                "disturbance_model": self.disturbance_model, "options": dict(self.options)}
+
+
+class LQR(_LQBase):
+    """LQR with full plant state (simulation only) and a resonator model of x0.
+
+    Options: ``effort_weight`` (0.1), ``disturbance`` ("scenario": resonators at the scenario's
+    tones, band model otherwise; or "band"), ``resonator_radius`` (0.9995), ``band_lo_hz``,
+    ``band_hi_hz`` (50, 60). The true plant is ``ctx.plant`` (FIR or state-space; not ``rig``)."""
+
+    name = "lqr"
+    uses_reference = True
+
+    def __init__(self, ctx: DesignContext | None = None, plant=None):
+        from plants.registry import make_plant
+
+        self.ctx = ctx = ctx or DesignContext()
+        self.options = parse_options(self.name, ctx.options, dict(LQ_DEFAULTS, disturbance="scenario"))
+        for key in ("sensor_noise_v", "disturbance_rms_v"):
+            require(key not in ctx.options, f"lqr: option {key!r} is for lqg (lqr knows the state)")
+        if plant is None:
+            require(not ctx.plant.startswith("rig"),
+                    f"lqr needs the full plant state: simulation plants only (got {ctx.plant!r})")
+            plant = make_plant(ctx.plant, batch_size=1, seed=ctx.seed)
+        require(getattr(plant, "linear", True), "lqr needs the full plant state: simulation plants only")
+        if hasattr(plant, "weights"):
+            w = plant.weights
+            require(w.ndim == 3, f"lqr: plant {ctx.plant!r} has a different member per batch row; "
+                                 "use perturbed:TIER:SEED")
+            real = fir_realisation(w)
+        elif all(hasattr(plant, m) for m in "abcd"):
+            real = statespace_realisation(plant)
+        else:
+            require(False, f"lqr needs the full plant state: cannot realise plant {ctx.plant!r}")
+        self.ap, self.bp, self.cp, self.dp = real
+        self._apt = self.ap.T.tocsr()
+        self._bpt = np.ascontiguousarray(self.bp.T)
+        self._design(*real)
+        self.q = self.a.shape[0] - self.n_plant
+        self.reset(ctx.batch_size)
+
+    def reset(self, batch_size: int) -> None:
+        self.batch_size = batch_size
+        self.pstate = np.zeros((batch_size, self.n_plant))
+        self.h = np.zeros((batch_size, self.q))
+
+    def step(self, sensors_v, reference_v=None):
+        require(reference_v is not None, "lqr needs the exciter drive x0 (full state)")
+        x0 = np.asarray(reference_v, dtype=np.float64).reshape(-1)
+        self.h[:, 1:] = self.h[:, :-1].copy()
+        self.h[:, 0] = x0
+        z = np.hstack([self.pstate, self.h])
+        u = -(z @ self._kt)
+        v = np.empty((self.batch_size, 1 + N_ACTUATORS))
+        v[:, 0] = x0
+        v[:, 1:] = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        self.pstate = np.asarray(self.pstate @ self._apt) + v @ self._bpt
+        return u
+
+    def frozen_state_space(self):
+        """(A, B, C, D): input [y(n-1) (4), x0(n)], output u(n) (4) (drives assumed unclipped).
+        State q(n) = [p(n), h(n-1)]."""
+        n, q = self.n_plant, self.q
+        kp, kh = self.k[:, :n], self.k[:, n:]
+        sh = np.eye(q, k=-1)
+        e0 = np.zeros((q, 1))
+        e0[0, 0] = 1.0
+        cq = np.hstack([-kp, -kh @ sh])
+        dx = -kh @ e0                                            # (4, 1)
+        ap = self.ap.toarray()
+        bp0, bpu = self.bp[:, :1], self.bp[:, 1:]
+        a = np.zeros((n + q, n + q))
+        a[:n, :n] = ap
+        a[:n] += bpu @ cq
+        a[n:, n:] = sh
+        bx = np.vstack([bp0 + bpu @ dx, e0])
+        b = np.hstack([np.zeros((n + q, N_SENSORS)), bx])
+        d = np.hstack([np.zeros((N_ACTUATORS, N_SENSORS)), dx])
+        return a, b, cq, d
+
+
+class LQG(_LQBase):
+    """LQG: the LQR gain on a steady-state Kalman predictor from the four sensors (``dlqe``).
+
+    Designed on ``ctx.model`` (FIR taps, default ``fir``) only. Options: ``effort_weight`` (0.1),
+    ``disturbance`` ("band" default; "scenario" gives it the tones, which DDPG is not given),
+    ``resonator_radius``, ``band_lo_hz``, ``band_hi_hz``, ``sensor_noise_v`` (1e-3 V),
+    ``disturbance_rms_v`` (0.3 V)."""
+
+    name = "lqg"
+    uses_reference = False
+
+    def __init__(self, ctx: DesignContext | None = None, model_weights=None):
+        self.ctx = ctx = ctx or DesignContext()
+        self.options = opts = parse_options(self.name, ctx.options, LQ_DEFAULTS)
+        require(opts["sensor_noise_v"] > 0 and opts["disturbance_rms_v"] > 0,
+                "lqg: options sensor_noise_v and disturbance_rms_v must be > 0")
+        if model_weights is None:
+            w = design_weights(ctx.model)
+        else:
+            from agents.linear_models import check_fir_model
+
+            w = check_fir_model(model_weights)
+        real = fir_realisation(w)
+        self._design(*real)
+        qn = opts["disturbance_rms_v"] ** 2 / ar_output_variance(self.ar)
+        self.qn, self.rn = qn, opts["sensor_noise_v"] ** 2
+        self.l, self.p_kf, self.eig_kf = kalman_gain(self.a, self.c, self.g, qn, self.rn)
+        self._at = self.a.T.tocsr()
+        self._lt = np.ascontiguousarray(self.l.T)
+        self._ct = np.ascontiguousarray(self.c.T)
+        self._dt = np.ascontiguousarray(self.d.T)
+        self.spectral_radius_estimator = float(np.max(np.abs(self.eig_kf)))
+        self.reset(ctx.batch_size)
+
+    def reset(self, batch_size: int) -> None:
+        self.batch_size = batch_size
+        self.z = np.zeros((batch_size, self.a.shape[0]))
+        self.u_prev = np.zeros((batch_size, N_ACTUATORS))
+
+    def step(self, sensors_v, reference_v=None):
+        y = np.asarray(sensors_v, dtype=np.float64)
+        innov = y - self.z @ self._ct - self.u_prev @ self._dt
+        self.z = np.asarray(self.z @ self._at) + self.u_prev @ self._bt + innov @ self._lt
+        u = -(self.z @ self._kt)
+        self.u_prev = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        return u
+
+    def info(self) -> dict:
+        out = super().info()
+        out["spectral_radius_estimator"] = self.spectral_radius_estimator
+        return out
+
+    def frozen_state_space(self):
+        """(A, B, C, D) of the compensator: input y(n-1) (4), output u(n) (4), state q(n) = z^(n-1)
+        (drives assumed unclipped): q(n+1) = F q + L y, u = -K F q - K L y, F = A - BK - LC + LDK."""
+        a = self.a.toarray()
+        f = a - self.b @ self.k - self.l @ self.c + self.l @ self.d @ self.k
+        return f, self.l.copy(), -self.k @ f, -self.k @ self.l

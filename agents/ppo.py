@@ -1,0 +1,180 @@
+"""PPO (Schulman et al. 2017, clipped objective) with GAE, on TorchRL building blocks, with the
+paper's observation, action and reward.
+
+Policy: the SAC policy form (``agents.sac.make_policy``): a TanhNormal on +-2 V around an
+``ActorMLP`` body with a learned state-independent std; what ships is its deterministic mean, which
+is exactly ``ActorMLP``. Critic: ``ValueMLP`` (3 x 200 tanh). ``ClipPPOLoss`` + ``GAE``.
+TorchRL's reference (sota-implementations/ppo, MuJoCo: 1 M frames, 64-step rollouts, 10 epochs,
+clip 0.2, lr 3e-4, gamma 0.99, lambda 0.95) is adapted: gamma as the other agents, std starting at
+``init_std`` (white policy noise is amplified out of band by the FIR model, see ``rl_common``),
+no entropy bonus, rollouts of ``rollout_steps`` per row over ``num_envs`` rows.
+
+Run: ``avcbench train ppo --plant fir --seed 0 --out runs/ppo-fir-s0.ckpt``.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModule
+
+from agents import rl_common as C
+
+AGENT = "ppo"
+
+
+@dataclass
+class PPOConfig(C.CommonConfig):
+    """PPO settings (defaults: the shipped ppo policy)."""
+
+    rollout_steps: int = 64
+    """Steps per row per rollout (the rollout holds num_envs x rollout_steps transitions)."""
+    epochs: int = 4
+    """Passes over each rollout."""
+    minibatch: int = 1024
+    """Transitions per gradient step."""
+    lr: float = 3e-4
+    """Adam learning rate (actor and critic)."""
+    clip_epsilon: float = 0.2
+    """PPO ratio clip."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    init_std: float = 0.01
+    """Initial pre-tanh standard deviation of the policy."""
+    critic_coeff: float = 1.0
+    """Weight of the critic loss."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip."""
+
+
+def make_agent(cfg: PPOConfig) -> dict:
+    from torchrl.data import Bounded
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from agents.sac import make_policy
+
+    spec = Bounded(low=-2.0, high=2.0, shape=(4,))
+    policy, mean, head = make_policy(cfg, spec)
+    policy.return_log_prob = True
+    value = TensorDictModule(C.ValueMLP(cfg.hidden, cfg.obs_scale), in_keys=["observation"], out_keys=["state_value"])
+    adv = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=value, average_gae=False)
+    loss = ClipPPOLoss(policy, value, clip_epsilon=cfg.clip_epsilon, entropy_bonus=False,
+                       critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
+    opt = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    return {"actor": mean, "policy": policy, "value": value, "adv": adv, "loss": loss, "opt": opt}
+
+
+def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
+    from agents.mlp import save_actor
+
+    out = Path(out)
+    log = log or (lambda m: print(m, file=sys.stderr))
+    C.seed_everything(cfg.seed, cfg.threads)
+    a = make_agent(cfg)
+    policy, loss, opt = a["policy"], a["loss"], a["opt"]
+    modules = {"loss": loss, "opt": opt}
+    steps, updates, wall_before, scale = 0, 0, 0.0, None
+    curve, evals = C.Curve(), []
+    best = {"score": -math.inf, "state": None, "eval": None, "steps": 0}
+    time_to_threshold = None
+    if resume:
+        ck = C.load_checkpoint(out, AGENT)
+        for k, m in modules.items():
+            m.load_state_dict(ck["state"][k])
+        ex = ck["extra"]
+        steps, updates, wall_before, scale = ex["steps"], ex["updates"], ex["wall_s"], ex["reward_scale"]
+        curve, best, evals = C.Curve(ex["curve"]), ex["best"], ex["evals"]
+        time_to_threshold = ex.get("time_to_threshold")
+        torch.set_rng_state(ex["torch_rng"])
+    if scale is None:
+        scale = C.resolve_reward_scale(cfg)
+    env = C.make_train_env(cfg)
+    if resume:
+        env.set_seed(cfg.seed + steps)
+    col = C.Collect(env)
+    col.start()
+    b, t_roll = cfg.num_envs, cfg.rollout_steps
+    bar = C.Progress(cfg.total_steps, steps, disable=not progress, desc=AGENT)
+    t0 = time.perf_counter()
+    last_ckpt = t0
+    next_eval = steps + cfg.eval_every_steps if cfg.eval_every_steps else math.inf
+    wall = lambda: wall_before + time.perf_counter() - t0  # noqa: E731
+
+    def finish() -> dict:
+        C.save_checkpoint(out, AGENT, cfg, modules, {
+            "steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
+            "best": best, "evals": evals, "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold})
+        shipped = C.make_actor(cfg)
+        use_best = cfg.select != "final" and best["state"] is not None
+        shipped.load_state_dict(best["state"] if use_best else a["actor"].state_dict())
+        prov = C.provenance(AGENT, cfg, wall(), steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
+                            if use_best else "final"), time_to_threshold=time_to_threshold)
+        save_actor(C.actor_file_for(out), shipped, AGENT, prov)
+        curve.write(out.with_suffix(""))
+        return prov
+
+    try:
+        while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
+            # --- collect a rollout with the stochastic policy ---
+            rollout = []
+            with torch.no_grad():
+                for _ in range(t_roll):
+                    td = policy(col.td.select("observation").clone())
+                    tr = col.step(td.get("action"))
+                    for k in td.keys():
+                        if k not in ("observation", "action"):
+                            tr.set(k, td.get(k))
+                    rollout.append(tr.exclude("step_count", ("next", "step_count")))
+            data = torch.stack(rollout, dim=1)  # (B, T): time last, as GAE expects
+            data.set(("next", "reward"), data.get(("next", "reward")) * scale)
+            steps += b * t_roll
+            # --- the algorithm: GAE advantages, then clipped-ratio epochs over minibatches ---
+            with torch.no_grad():
+                a["adv"](data)
+            flat = data.reshape(-1)
+            for _ in range(cfg.epochs):
+                perm = torch.randperm(flat.shape[0])
+                for i in range(0, flat.shape[0], cfg.minibatch):
+                    mb = flat[perm[i:i + cfg.minibatch]]
+                    ltd = loss(mb)
+                    total = ltd["loss_objective"] + ltd["loss_critic"]
+                    opt.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip)
+                    opt.step()
+                    updates += 1
+            ret = col.pop_returns()
+            bar.update(b * t_roll, steps, updates, ret)
+            curve.add(plant_steps=steps, wall_s=round(wall(), 2), episode_return=("" if ret is None else ret),
+                      mean_reward_scaled=float(data.get(("next", "reward")).mean()),
+                      loss_actor=float(ltd["loss_objective"].detach()), loss_critic=float(ltd["loss_critic"].detach()))
+            if steps >= next_eval:
+                next_eval += cfg.eval_every_steps
+                ev = C.quick_eval(a["actor"], cfg.eval_plant, "sim1", cfg.eval_seconds)
+                evals.append((steps, ev))
+                curve.add(plant_steps=steps, wall_s=round(wall(), 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
+                          sim1_worst_rms_pct=ev["worst_rms_pct"])
+                score = ev["worst_psd_pct"] if ev["stable"] and min(ev["rms_red_pct"]) > 0 else -math.inf
+                if time_to_threshold is None and score >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
+                    time_to_threshold = {"wall_s": round(wall(), 1), "plant_steps": steps}
+                if score > best["score"]:
+                    best = {"score": score, "state": {k: v.clone() for k, v in a["actor"].state_dict().items()},
+                            "eval": ev, "steps": steps}
+                bar.bar.write(f"[ppo] {steps / 1e6:.2f} M steps: sim1 RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
+                              f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %", file=sys.stderr)
+            if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
+                finish()
+                last_ckpt = time.perf_counter()
+    finally:
+        bar.close()
+    prov = finish()
+    return {"agent": AGENT, "checkpoint": str(out), "actor_file": str(C.actor_file_for(out)), "plant_steps": steps,
+            "updates": updates, "wall_s": wall(), "steps_per_s": steps / max(wall(), 1e-9),
+            "updates_per_s": updates / max(wall(), 1e-9), "reward_scale": scale, "time_to_threshold": time_to_threshold,
+            "best_eval": best["eval"], "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"]}

@@ -1,0 +1,645 @@
+"""Shared pieces of the RL agents (ddpg, td3, sac, ppo): configuration, builders, the batched
+collection step, in-band exploration noise, a quick sim1 evaluator, checkpoints and learning curves.
+
+Layout follows TorchRL's sota-implementations: a config dataclass holds every number (``CommonConfig``
+here, extended per agent), builders construct the pieces from it, and each agent file wires them in
+a short, straight loop.
+
+Why the choices below (measured on the shipped ``fir`` plant):
+- The identified FIR model is trusted only in 50-60 Hz; outside it its gain from actuator to sensor
+  is 2-20 V/V at 80-500 Hz and 6-21 V/V below 30 Hz, against 0.1-0.4 V/V in band. White exploration
+  noise of 0.1 V therefore shakes the sensors by ~0.5-1 V, ten times the vibration the agent should
+  remove, and drowns the reward. Exploration noise is band-limited to ``explore_band_hz`` instead
+  (``BandNoise``), and stochastic policies (SAC, PPO) start and stay at a small standard deviation.
+- Observations are scaled by ``obs_scale`` (sensor RMS ~0.1 V -> ~1) inside ``ActorMLP``; rewards
+  are divided by the uncontrolled mean squared sensor sum (``reward_scale`` = "auto") so the
+  uncontrolled plant earns about -1 per step.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.mlp import HISTORY, OBS_DIM, ActorMLP
+from plants.errors import BadInput
+
+N_ACT = 4
+CKPT_FORMAT = "avcbench-train-ckpt-v1"
+
+
+# -- configuration ------------------------------------------------------------------------------
+@dataclass
+class CommonConfig:
+    """Settings every agent shares. Each field is one number of the experiment."""
+
+    plant: str = "fir"
+    """Plant trained on (any plant name; ``perturbed:TIER`` = a different member per row, redrawn at reset)."""
+    scenario: str = "noise"
+    """Exciter during training (the paper: 50-60 Hz narrow-band noise)."""
+    random_tones: int = 0
+    """Extra random in-band sines per env row (0 = the paper's noise only)."""
+    num_envs: int = 128
+    """Plants stepped together (rows of the batched env)."""
+    episode_steps: int = 2_000
+    """Steps per episode (truncation); the paper used 1e5."""
+    total_steps: int = 4_000_000
+    """Plant-steps (transitions) to train for, summed over rows."""
+    seed: int = 0
+    """Seeds torch, the env and the exploration noise."""
+    gamma: float = 0.9
+    """Discount."""
+    obs_scale: float = 10.0
+    """Observation scale applied first in the actor and critic (V -> ~unit)."""
+    reward_scale: float | str = "auto"
+    """Reward multiplier; "auto": 1 / (uncontrolled mean squared sensor sum under the training exciter)."""
+    hidden: tuple = (200, 200, 200)
+    """Hidden widths of actor and critic (the paper: three layers of 200 tanh units)."""
+    threads: int = 2
+    """torch.set_num_threads during training."""
+    eval_every_steps: int = 250_000
+    """Evaluate on sim1 every this many plant-steps (0: never)."""
+    eval_seconds: float = 4.5
+    """Scored seconds of each periodic sim1 evaluation (after a 1.5 s warm-up)."""
+    select: str = "sim1-worst-psd"
+    """Which checkpoint the actor file holds: "final", or "sim1-worst-psd" (best worst PSD-peak
+    reduction over the periodic sim1 evaluations, seeds 1000+: model selection, reported as such)."""
+    curve_every_steps: int = 50_000
+    """Learning-curve row every this many plant-steps."""
+    checkpoint_every_s: float = 60.0
+    """Write the training checkpoint at least this often (seconds)."""
+    eval_plant: str = "fir"
+    """Plant of the periodic sim1 evaluation."""
+    actor_bias: bool = False
+    """Train the actor's biases. False (default): biases stay 0, the actor is an odd function of the
+    observation (like the linear optimum), so it cannot emit a constant offset, which the FIR model
+    would amplify 6-21x near DC."""
+    max_wall_s: float = 0.0
+    """Stop after this many seconds of training wall time (0: no limit; the budget is total_steps)."""
+
+
+@dataclass
+class OffPolicyConfig(CommonConfig):
+    """Settings of the replay-based agents (ddpg, td3, sac)."""
+
+    buffer_size: int = 1_000_000
+    """FIFO replay capacity (transitions)."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    learning_starts: int = 50_000
+    """Plant-steps collected before the first update."""
+    updates_per_step: int = 1
+    """Gradient steps per batched env step (num_envs transitions)."""
+    tau: float = 0.005
+    """Target-network soft-update rate (SoftUpdate)."""
+    lr_actor: float = 1e-4
+    """Actor learning rate (Adam)."""
+    lr_critic: float = 1e-3
+    """Critic learning rate (Adam)."""
+    explore_sigma_init_v: float = 0.3
+    """RMS (V) of the band-limited exploration noise at the start."""
+    explore_sigma_end_v: float = 0.05
+    """RMS (V) of the exploration noise after the annealing."""
+    explore_anneal_steps: int = 2_000_000
+    """Plant-steps over which the noise RMS is annealed linearly."""
+    explore_band_hz: tuple = (45.0, 65.0)
+    """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
+
+
+def config_from_dict(cls, data: dict, where: str = "config"):
+    """Build a config dataclass from a dict, refusing unknown keys (``BadInput``)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise BadInput(f"{where}: unknown setting(s) {', '.join(sorted(unknown))} for {cls.__name__}")
+    data = dict(data)
+    if "hidden" in data:
+        data["hidden"] = tuple(data["hidden"])
+    return cls(**data)
+
+
+def seed_everything(seed: int, threads: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.set_num_threads(max(1, int(threads)))
+
+
+# -- builders -----------------------------------------------------------------------------------
+def make_train_env(cfg: CommonConfig):
+    from plants.envs import make_env
+
+    return make_env(cfg.plant, batch_size=cfg.num_envs, scenario=cfg.scenario, seed=cfg.seed,
+                    max_steps=cfg.episode_steps, random_tones=cfg.random_tones)
+
+
+def auto_reward_scale(cfg: CommonConfig, n_steps: int = 3000) -> float:
+    """1 / mean uncontrolled sum of squared sensors (V^2) under the training exciter (last 2/3 of n_steps)."""
+    from plants.envs import make_env
+
+    env = make_env(cfg.plant, batch_size=8, scenario=cfg.scenario, seed=cfg.seed + 7919, max_steps=n_steps,
+                   random_tones=cfg.random_tones)
+    td = env.reset()
+    td["action"] = torch.zeros(8, N_ACT)
+    rs = []
+    for n in range(n_steps):
+        out = env.step(td)
+        if n >= n_steps // 3:
+            rs.append(out["next", "reward"])
+    return float(1.0 / (-torch.stack(rs).mean()).clamp_min(1e-12))
+
+
+def resolve_reward_scale(cfg: CommonConfig) -> float:
+    return auto_reward_scale(cfg) if cfg.reward_scale == "auto" else float(cfg.reward_scale)
+
+
+def make_actor(cfg: CommonConfig) -> ActorMLP:
+    """The deterministic actor every agent ships (agents.mlp.ActorMLP). Its last layer starts 100x
+    smaller than PyTorch's default and with zero bias: a random constant offset of ~1 V would meet
+    the FIR model's 6-21 V/V gain near DC and swamp the first episodes."""
+    actor = ActorMLP(hidden=tuple(cfg.hidden), obs_scale=cfg.obs_scale)
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(0.01)
+        for name, p in actor.named_parameters():
+            if name.endswith("bias") and not cfg.actor_bias:
+                p.zero_()
+        actor.net[-1].bias.zero_()
+    return actor
+
+
+def actor_trainables(params, cfg: CommonConfig) -> list:
+    """The actor parameters an optimizer should move (biases excluded unless ``cfg.actor_bias``).
+    ``params``: a loss module's TensorDictParams of the actor network."""
+    flat = params.flatten_keys()
+    return [v for k, v in flat.items() if cfg.actor_bias or not k.endswith("bias")]
+
+
+class CriticMLP(nn.Module):
+    """Q(obs (..., 200) V, action (..., 4) V) -> (..., 1): tanh MLP on [obs*obs_scale, action/2]."""
+
+    def __init__(self, hidden=(200, 200, 200), obs_scale: float = 10.0, action_scale_v: float = 2.0):
+        super().__init__()
+        layers: list[nn.Module] = []
+        last = OBS_DIM + N_ACT
+        for w in hidden:
+            layers += [nn.Linear(last, w), nn.Tanh()]
+            last = w
+        layers.append(nn.Linear(last, 1))
+        self.net = nn.Sequential(*layers)
+        self.obs_scale, self.action_scale_v = float(obs_scale), float(action_scale_v)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([observation * self.obs_scale, action / self.action_scale_v], -1))
+
+
+class ValueMLP(nn.Module):
+    """V(obs (..., 200) V) -> (..., 1): tanh MLP on obs*obs_scale (PPO's critic)."""
+
+    def __init__(self, hidden=(200, 200, 200), obs_scale: float = 10.0):
+        super().__init__()
+        layers: list[nn.Module] = []
+        last = OBS_DIM
+        for w in hidden:
+            layers += [nn.Linear(last, w), nn.Tanh()]
+            last = w
+        layers.append(nn.Linear(last, 1))
+        self.net = nn.Sequential(*layers)
+        self.obs_scale = float(obs_scale)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.net(observation * self.obs_scale)
+
+
+def make_replay_buffer(size: int, batch_size: int):
+    """FIFO storage (oldest transitions overwritten), uniform sampling: the paper's FIFO replay."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(size)), batch_size=int(batch_size))
+
+
+class BandNoise:
+    """Band-limited Gaussian exploration noise for B rows x 4 actuators, in volts.
+
+    White noise through a 4th-order Butterworth band-pass (``band_hz``), scaled to RMS ``sigma_v``
+    (annealed linearly from ``sigma_init_v`` to ``sigma_end_v`` over ``anneal_steps`` calls). Generated
+    in chunks with per-row filter state; seeded. ``next()`` -> (B, 4) float32 tensor."""
+
+    def __init__(self, batch: int, sigma_init_v: float, sigma_end_v: float, anneal_steps: int,
+                 band_hz=(45.0, 65.0), fs_hz: float = 1000.0, seed: int = 0, chunk: int = 1000):
+        from scipy.signal import butter, sosfilt
+
+        self.b, self.chunk = batch, chunk
+        self.sigma_init, self.sigma_end, self.anneal = sigma_init_v, sigma_end_v, max(1, int(anneal_steps))
+        self.sos = butter(4, list(band_hz), btype="bandpass", fs=fs_hz, output="sos")
+        self.rng = np.random.default_rng([seed, 0xB0B])
+        self.zi = np.zeros((self.sos.shape[0], batch, N_ACT, 2))
+        # unit-RMS gain, measured on a long burn-in
+        x, self.zi = sosfilt(self.sos, self.rng.standard_normal((batch, N_ACT, 4000)), axis=-1, zi=self.zi)
+        self.unit = 1.0 / max(float(x[..., 2000:].std()), 1e-12)
+        self.buf = np.zeros((chunk, batch, N_ACT), dtype=np.float32)
+        self.pos = chunk
+        self.calls = 0
+
+    @property
+    def sigma_v(self) -> float:
+        frac = min(1.0, self.calls / self.anneal)
+        return self.sigma_init + frac * (self.sigma_end - self.sigma_init)
+
+    def next(self) -> torch.Tensor:
+        from scipy.signal import sosfilt
+
+        if self.pos >= self.chunk:
+            x, self.zi = sosfilt(self.sos, self.rng.standard_normal((self.b, N_ACT, self.chunk)), axis=-1, zi=self.zi)
+            self.buf = np.ascontiguousarray(np.moveaxis(x * self.unit, -1, 0), dtype=np.float32)
+            self.pos = 0
+        out = torch.from_numpy(self.buf[self.pos]) * self.sigma_v
+        self.pos += 1
+        self.calls += 1
+        return out
+
+    def state_dict(self) -> dict:
+        return {"calls": self.calls}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.calls = int(sd["calls"])
+
+
+# -- quick evaluation (plants only: agents never import bench) ------------------------------------
+def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seconds: float = 4.5,
+               warmup_s: float = 1.5, seed: int = 1000, batch: int = 2) -> dict:
+    """Closed-loop score of a frozen actor, batched over ``batch`` exciter seeds, in the loop of
+    ``bench.evaluate`` (u(n) = actor(y(n-1) history), clipped to +-2 V). PSD: Welch, Hann, 4096-sample
+    segments, 50 % overlap; peak = max within +-0.5 Hz of each tone (or of the 50-60 Hz band).
+
+    Returns {"rms_red_pct": (4,) median over seeds, "psd_red_pct": (4, T) median, "worst_psd_pct",
+    "worst_rms_pct", "stable"}."""
+    from scipy.signal import welch
+
+    from plants.registry import make_plant
+    from plants.scenarios import make_scenario
+
+    scen = make_scenario(scenario)
+    p = make_plant(plant, batch_size=batch, seed=seed)
+    fs = p.fs_hz
+    n_w, n = int(warmup_s * fs), int((warmup_s + seconds) * fs)
+    x0 = scen.drive(n, fs, seed=seed, batch=batch)
+    drive = np.zeros((batch, n, 5))
+    drive[:, :, 0] = x0
+    p.reset()
+    if p.linear:
+        yu = p.simulate(drive)
+    else:
+        yu = np.stack([p.step(drive[:, k]) for k in range(n)], 1)
+    p.reset()
+    p.manual_seed(seed)
+    hist = torch.zeros(batch, OBS_DIM)
+    yc = np.zeros((batch, n, 4))
+    y = np.zeros((batch, 4))
+    stable = True
+    with torch.no_grad():
+        for k in range(n):
+            hist = torch.cat([torch.from_numpy(y).float(), hist[:, :-4]], 1)
+            u = actor(hist).numpy().astype(np.float64).clip(-2, 2)
+            drive[:, k, 1:] = u
+            y = p.step(drive[:, k])
+            if not np.all(np.isfinite(y)) or np.abs(y).max() > 50:
+                stable = False
+                y = np.nan_to_num(np.clip(y, -50, 50))
+            yc[:, k] = y
+    yu, yc = yu[:, n_w:], yc[:, n_w:]
+    rms_u, rms_c = np.sqrt((yu**2).mean(1)), np.sqrt((yc**2).mean(1))
+    rms_red = 100 * (1 - rms_c / rms_u)
+    f, pu = welch(yu, fs=fs, window="hann", nperseg=min(4096, yu.shape[1]), axis=1)
+    _, pc = welch(yc, fs=fs, window="hann", nperseg=min(4096, yu.shape[1]), axis=1)
+    bands = [(t - 0.5, t + 0.5) for t in scen.tones_hz] if scen.tonal else [scen.peak_band_hz]
+    red = []
+    for lo, hi in bands:
+        m = (f >= lo) & (f <= hi)
+        if not m.any():  # short records: the nearest bin
+            m = np.abs(f - (lo + hi) / 2) == np.abs(f - (lo + hi) / 2).min()
+        red.append(100 * (1 - pc[:, m].max(1) / pu[:, m].max(1)))  # (batch, 4)
+    psd_red = np.stack(red, -1)  # (batch, 4, T)
+    med_rms, med_psd = np.median(rms_red, 0), np.median(psd_red, 0)
+    return {"rms_red_pct": med_rms.tolist(), "psd_red_pct": med_psd.tolist(),
+            "worst_psd_pct": float(med_psd.min()), "worst_rms_pct": float(med_rms.min()), "stable": stable}
+
+
+# -- checkpoints --------------------------------------------------------------------------------
+def save_checkpoint(path: str | Path, agent: str, cfg, modules: dict[str, Any], extra: dict) -> None:
+    """Write a training checkpoint atomically: the config, the state of every module/optimizer, counters."""
+    from plants.fileio import atomic_write_bytes
+
+    payload = {"format": CKPT_FORMAT, "agent": agent, "config": dataclasses.asdict(cfg),
+               "state": {k: v.state_dict() for k, v in modules.items()}, "extra": extra}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | Path, agent: str | None = None) -> dict:
+    """Read a training checkpoint; a missing, truncated or foreign file, or one of another agent,
+    raises ``BadInput``."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such checkpoint")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise BadInput(f"{path}: not a readable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:100]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CKPT_FORMAT:
+        raise BadInput(f"{path}: not an avcbench training checkpoint (expected format {CKPT_FORMAT!r})")
+    if agent is not None and payload.get("agent") != agent:
+        raise BadInput(f"{path}: checkpoint of agent {payload.get('agent')!r}, not {agent!r}")
+    return payload
+
+
+def actor_file_for(ckpt: str | Path) -> Path:
+    """The actor file written beside a checkpoint: ``X.ckpt`` -> ``X.pt`` (``X.pt`` -> ``X.actor.pt``)."""
+    ckpt = Path(ckpt)
+    return ckpt.with_suffix(".actor.pt") if ckpt.suffix == ".pt" else ckpt.with_suffix(".pt")
+
+
+# -- learning curve -----------------------------------------------------------------------------
+CURVE_FIELDS = ["plant_steps", "wall_s", "episode_return", "mean_reward_scaled", "loss_actor", "loss_critic",
+                "sim1_worst_psd_pct", "sim1_worst_rms_pct"]
+
+
+class Curve:
+    """Learning curve rows -> CSV and PNG (the paper's Figure 7: return per episode)."""
+
+    def __init__(self, rows: list | None = None):
+        self.rows: list[dict] = list(rows or [])
+
+    def add(self, **row) -> None:
+        self.rows.append({k: row.get(k, "") for k in CURVE_FIELDS})
+
+    def write(self, stem: str | Path) -> tuple[Path, Path]:
+        from plants.fileio import atomic_path, atomic_write_text
+
+        stem = Path(stem)
+        sio = io.StringIO()
+        w = csv.DictWriter(sio, fieldnames=CURVE_FIELDS)
+        w.writeheader()
+        for r in self.rows:
+            w.writerow(r)
+        csv_path, png_path = stem.with_suffix(".curve.csv"), stem.with_suffix(".curve.png")
+        atomic_write_text(csv_path, sio.getvalue())
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+        ep = [r for r in self.rows if r["episode_return"] != ""]
+        if ep:
+            ax[0].plot([r["plant_steps"] / 1e6 for r in ep], [r["episode_return"] for r in ep], ".-")
+        ax[0].set_xlabel("plant-steps (millions)")
+        ax[0].set_ylabel("mean episode return (V^2, unscaled)")
+        ax[0].set_title("learning curve (training exciter)")
+        ev = [r for r in self.rows if r["sim1_worst_psd_pct"] != ""]
+        if ev:
+            xs = [r["plant_steps"] / 1e6 for r in ev]
+            ax[1].plot(xs, [r["sim1_worst_psd_pct"] for r in ev], "o-", label="worst PSD-peak reduction")
+            ax[1].plot(xs, [r["sim1_worst_rms_pct"] for r in ev], "s-", label="worst RMS reduction")
+            ax[1].axhline(62.24, color="gray", ls=":", label="paper worst PSD cell")
+            ax[1].legend(fontsize=8)
+        ax[1].set_xlabel("plant-steps (millions)")
+        ax[1].set_ylabel("sim1 reduction (%)")
+        ax[1].set_title("periodic sim1 evaluation")
+        fig.tight_layout()
+        with atomic_path(png_path) as tmp:
+            fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+        return csv_path, png_path
+
+
+# -- progress -----------------------------------------------------------------------------------
+class Progress:
+    """tqdm bar on stderr: return, steps/s, updates/s, ETA (over plant-steps)."""
+
+    def __init__(self, total: int, initial: int = 0, disable: bool = False, desc: str = "train"):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, file=sys.stderr,
+                        disable=disable, desc=desc, dynamic_ncols=True, mininterval=1.0)
+        self.t0, self.s0, self.u0 = time.perf_counter(), initial, 0
+
+    def update(self, steps: int, done_steps: int, updates: int, ret: float | None, extra: str = "") -> None:
+        dt = max(time.perf_counter() - self.t0, 1e-9)
+        if ret is not None:
+            self.last_ret = ret
+        r = getattr(self, "last_ret", None)
+        head = f"return={r:.4g} " if r is not None else ""
+        self.bar.set_postfix_str(f"{head}steps/s={(done_steps - self.s0) / dt:.3g} "
+                                 f"updates/s={(updates - self.u0) / dt:.3g} {extra}", refresh=False)
+        self.bar.update(steps)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+# -- the batched collection loop shared by the off-policy agents ----------------------------------
+@dataclass
+class Collect:
+    """Steps the batched env with a behaviour policy and tracks per-row episode returns."""
+
+    env: Any
+    td: Any = None
+    ep_return: torch.Tensor | None = None
+    finished: list = field(default_factory=list)   # unscaled returns of finished episodes
+
+    def start(self) -> None:
+        self.td = self.env.reset()
+        self.ep_return = torch.zeros(self.env.batch_size[0])
+
+    def step(self, action: torch.Tensor):
+        """Apply ``action`` (B, 4) V; returns the transition TensorDict (B,) with its ``next`` entry."""
+        self.td.set("action", action)
+        out, self.td = self.env.step_and_maybe_reset(self.td)
+        r = out.get(("next", "reward")).squeeze(-1)
+        self.ep_return += r
+        done = out.get(("next", "done")).squeeze(-1)
+        if bool(done.any()):
+            self.finished.extend(self.ep_return[done].tolist())
+            self.ep_return[done] = 0
+        return out
+
+    def pop_returns(self) -> float | None:
+        if not self.finished:
+            return None
+        v = float(np.mean(self.finished))
+        self.finished.clear()
+        return v
+
+
+def provenance(agent: str, cfg, wall_s: float, plant_steps: int, command: str | None = None, **more) -> dict:
+    """The provenance dict stored in a shipped actor file (git-free)."""
+    import platform
+
+    return {"agent": agent, "command": command or " ".join(["avcbench"] + sys.argv[1:]), "seed": int(cfg.seed),
+            "plant": cfg.plant, "scenario": cfg.scenario, "wall_time_s": round(float(wall_s), 1),
+            "plant_steps": int(plant_steps), "torch": torch.__version__, "python": platform.python_version(),
+            "threads": int(cfg.threads), "config": dataclasses.asdict(cfg), **more}
+
+
+def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], out: str | Path,
+                   resume: bool = False, progress: bool = True, log: Callable[[str], None] | None = None,
+                   rerun: str | None = None) -> dict:
+    """The batched off-policy loop shared by ddpg, td3 and sac.
+
+    ``parts``: {"actor": ActorMLP (the deterministic actor that ships), "behaviour": obs (B,200) ->
+    action (B,4) V (exploration included; no grad), "modules": {name: module/optimizer to checkpoint},
+    "noise": BandNoise or None}. ``update(batch)`` does one gradient step and returns float losses
+    {"actor": .., "critic": ..}. Writes ``out`` (training checkpoint), the actor file beside it
+    (``actor_file_for(out)``) and the learning curve (CSV, PNG). Returns a summary dict."""
+    from agents.mlp import save_actor
+
+    out = Path(out)
+    log = log or (lambda m: print(m, file=sys.stderr))
+    actor: ActorMLP = parts["actor"]
+    modules: dict = parts["modules"]
+    noise: BandNoise | None = parts.get("noise")
+    steps, updates, wall_before = 0, 0, 0.0
+    curve = Curve()
+    best = {"score": -math.inf, "state": None, "eval": None, "steps": 0}
+    evals: list = []
+    time_to_threshold = None
+    scale = None
+    if resume:
+        ck = load_checkpoint(out, agent)
+        for k, m in modules.items():
+            m.load_state_dict(ck["state"][k])
+        ex = ck["extra"]
+        steps, updates, wall_before, scale = ex["steps"], ex["updates"], ex["wall_s"], ex["reward_scale"]
+        curve = Curve(ex["curve"])
+        best = ex["best"]
+        evals = ex["evals"]
+        time_to_threshold = ex.get("time_to_threshold")
+        if noise is not None:
+            noise.load_state_dict(ex["noise"])
+        torch.set_rng_state(ex["torch_rng"])
+        log(f"resumed {out} at {steps} plant-steps (the replay buffer starts empty again)")
+    if scale is None:
+        scale = resolve_reward_scale(cfg)
+    env = make_train_env(cfg)
+    if resume:
+        env.set_seed(cfg.seed + steps)
+    col = Collect(env)
+    col.start()
+    rb = make_replay_buffer(cfg.buffer_size, cfg.batch_size)
+    b = cfg.num_envs
+    bar = Progress(cfg.total_steps, steps, disable=not progress, desc=agent)
+    t0 = time.perf_counter()
+    last_ckpt = t0
+    next_curve = steps + cfg.curve_every_steps
+    next_eval = steps + cfg.eval_every_steps if cfg.eval_every_steps else math.inf
+    losses: dict = {}
+    rr = None
+    if rerun:
+        import rerun as rr_mod
+
+        rr = rr_mod
+        rr.init(f"avcbench-train-{agent}", spawn=False)
+        rr.save(rerun)
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - t0
+
+    def checkpoint() -> None:
+        save_checkpoint(out, agent, cfg, modules, {
+            "steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
+            "best": best, "evals": evals, "noise": noise.state_dict() if noise is not None else None,
+            "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold})
+
+    def write_actor() -> dict:
+        state = best["state"] if (cfg.select != "final" and best["state"] is not None) else None
+        shipped = make_actor(cfg)
+        shipped.load_state_dict(state if state is not None else actor.state_dict())
+        prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else
+                          f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"),
+                          selected_eval=best["eval"] if state is not None else (evals[-1][1] if evals else None),
+                          time_to_threshold=time_to_threshold)
+        save_actor(actor_file_for(out), shipped, agent, prov)
+        curve.write(out.with_suffix(""))
+        return prov
+
+    recent: list = []
+    try:
+        while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
+            with torch.no_grad():
+                action = parts["behaviour"](col.td.get("observation"))
+            tr = col.step(action)
+            batch_td = tr.select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                 ("next", "done"), ("next", "terminated")).clone()
+            batch_td.set(("next", "reward"), batch_td.get(("next", "reward")) * scale)
+            rb.extend(batch_td)
+            steps += b
+            recent.append(float(batch_td.get(("next", "reward")).mean()))
+            if steps >= cfg.learning_starts:
+                for _ in range(cfg.updates_per_step):
+                    losses = update(rb.sample())
+                    updates += 1
+            ret = col.pop_returns()
+            bar.update(b, steps, updates, ret)
+            if steps >= next_curve:
+                next_curve += cfg.curve_every_steps
+                curve.add(plant_steps=steps, wall_s=round(wall(), 2), episode_return=("" if ret is None else ret),
+                          mean_reward_scaled=float(np.mean(recent)), loss_actor=losses.get("actor", ""),
+                          loss_critic=losses.get("critic", ""))
+                recent.clear()
+                if rr is not None:
+                    rr.set_time("plant_steps", sequence=steps)
+                    rr.log("train/mean_reward_scaled", rr.Scalars(curve.rows[-1]["mean_reward_scaled"]))
+            if steps >= next_eval:
+                next_eval += cfg.eval_every_steps
+                actor.eval()
+                ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
+                actor.train()
+                evals.append((steps, ev))
+                curve.add(plant_steps=steps, wall_s=round(wall(), 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
+                          sim1_worst_rms_pct=ev["worst_rms_pct"])
+                score = ev["worst_psd_pct"] if ev["stable"] and min(ev["rms_red_pct"]) > 0 else -math.inf
+                if time_to_threshold is None and ev["stable"] and ev["worst_psd_pct"] >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
+                    time_to_threshold = {"wall_s": round(wall(), 1), "plant_steps": steps}
+                if score > best["score"]:
+                    best = {"score": score, "state": {k: v.clone() for k, v in actor.state_dict().items()},
+                            "eval": ev, "steps": steps}
+                bar.bar.write(f"[{agent}] {steps / 1e6:.2f} M steps, {wall():.0f} s: sim1 RMS red "
+                              f"{np.round(ev['rms_red_pct'], 1).tolist()} %, worst PSD-peak red "
+                              f"{ev['worst_psd_pct']:.1f} %", file=sys.stderr)
+                if rr is not None:
+                    rr.log("eval/sim1_worst_psd_pct", rr.Scalars(ev["worst_psd_pct"]))
+            if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
+                checkpoint()
+                write_actor()
+                last_ckpt = time.perf_counter()
+    finally:
+        bar.close()
+    checkpoint()
+    prov = write_actor()
+    return {"agent": agent, "checkpoint": str(out), "actor_file": str(actor_file_for(out)),
+            "plant_steps": steps, "updates": updates, "wall_s": wall(), "steps_per_s": steps / max(wall(), 1e-9),
+            "updates_per_s": updates / max(wall(), 1e-9), "reward_scale": scale,
+            "time_to_threshold": time_to_threshold, "best_eval": best["eval"],
+            "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"]}
+
+
+def act(actor: ActorMLP, obs) -> np.ndarray:
+    """Deterministic drives (B, 4) V for observations (B, 200) V; a wrong size raises ``BadInput``."""
+    o = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+    if o.ndim == 1:
+        o = o[None]
+    if o.ndim != 2 or o.shape[1] != OBS_DIM:
+        raise BadInput(f"observation must have {OBS_DIM} values per row (50 samples x 4 sensors), got shape {tuple(o.shape)}")
+    with torch.no_grad():
+        return actor(o).numpy()

@@ -1,0 +1,121 @@
+"""SAC (Haarnoja et al. 2018) on TorchRL building blocks, with the paper's observation, action, reward.
+
+Policy: a tanh-squashed Gaussian (``TanhNormal`` on +-2 V) whose mean network is exactly the shipped
+``agents.mlp.ActorMLP`` body (3 x 200 tanh; the loc is its last linear layer, so the deterministic
+action 2 tanh(loc) *is* ``ActorMLP``), with a learned state-independent log standard deviation.
+Twin critics (``SACLoss``, ``num_qvalue_nets=2``), learned temperature.
+
+Adapted from TorchRL's reference (sota-implementations/sac: target_entropy "auto" = -4, alpha_init 1)
+because of the plant: the policy's own samples are white noise, and the FIR model amplifies white
+drive noise by 2-20 V/V outside 50-60 Hz (see ``rl_common``). The std therefore starts at
+``init_std`` (pre-tanh; 0.01 -> ~0.02 V) and the entropy target is low (``target_entropy``),
+alpha starts at 1e-3 (rewards are scaled to ~-1 per step).
+
+Run: ``avcbench train sac --plant fir --seed 0 --out runs/sac-fir-s0.ckpt``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from agents import rl_common as C
+from agents.mlp import ActorMLP
+
+AGENT = "sac"
+
+
+@dataclass
+class SACConfig(C.OffPolicyConfig):
+    """SAC settings (defaults: the shipped sac policy)."""
+
+    lr_actor: float = 3e-4
+    """Actor learning rate (Adam)."""
+    lr_alpha: float = 3e-4
+    """Temperature learning rate (Adam)."""
+    alpha_init: float = 1e-3
+    """Initial entropy temperature."""
+    target_entropy: float = -16.0
+    """Entropy target (nats, 4 actions): about a 0.005 pre-tanh std per drive."""
+    init_std: float = 0.01
+    """Initial pre-tanh standard deviation of the policy."""
+    grad_clip: float = 10.0
+    """Gradient-norm clip."""
+
+
+class GaussianHead(nn.Module):
+    """obs (..., 200) -> (loc (..., 4), scale (..., 4)): loc from an ActorMLP body, scale = exp(log_std)."""
+
+    def __init__(self, mean: ActorMLP, init_std: float):
+        super().__init__()
+        self.mean = mean
+        self.log_std = nn.Parameter(torch.full((4,), math.log(init_std)))
+
+    def forward(self, observation):
+        loc = self.mean.net(observation * self.mean.obs_scale)
+        scale = self.log_std.clamp(-12, 1).exp().expand_as(loc)
+        return loc, scale
+
+
+def make_policy(cfg, spec):
+    """The ProbabilisticActor (TanhNormal on +-2 V) around an ActorMLP body; returns (policy, ActorMLP)."""
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    mean = C.make_actor(cfg)
+    head = GaussianHead(mean, cfg.init_std)
+    policy = ProbabilisticActor(TensorDictModule(head, in_keys=["observation"], out_keys=["loc", "scale"]),
+                                in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
+                                distribution_kwargs={"low": -2.0, "high": 2.0}, return_log_prob=False)
+    return policy, mean, head
+
+
+def make_agent(cfg: SACConfig) -> dict:
+    from torchrl.data import Bounded
+    from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
+
+    spec = Bounded(low=-2.0, high=2.0, shape=(4,))
+    policy, mean, head = make_policy(cfg, spec)
+    critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
+    critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
+    loss = SACLoss(policy, critic_m, num_qvalue_nets=2, loss_function="l2", alpha_init=cfg.alpha_init,
+                   action_spec=spec, target_entropy=cfg.target_entropy)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+    updater = SoftUpdate(loss, tau=cfg.tau)
+    opt_actor = torch.optim.Adam(C.actor_trainables(loss.actor_network_params, cfg), lr=cfg.lr_actor)
+    opt_critic = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=cfg.lr_critic)
+    opt_alpha = torch.optim.Adam([loss.log_alpha], lr=cfg.lr_alpha)
+    return {"actor": mean, "head": head, "policy": policy, "loss": loss, "updater": updater,
+            "opt_actor": opt_actor, "opt_critic": opt_critic, "opt_alpha": opt_alpha}
+
+
+def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
+    from torchrl.modules import TanhNormal
+
+    C.seed_everything(cfg.seed, cfg.threads)
+    a = make_agent(cfg)
+    loss, head = a["loss"], a["head"]
+
+    def behaviour(obs):
+        loc, scale = head(obs)
+        return TanhNormal(loc, scale, low=-2.0, high=2.0).sample().clamp(-2.0, 2.0)
+
+    def update(batch) -> dict:
+        # --- the algorithm: twin soft-Q critics, actor to max Q - alpha log pi, temperature to the target ---
+        td = loss(batch)
+        total = td["loss_actor"] + td["loss_qvalue"] + td["loss_alpha"]
+        for k in ("opt_actor", "opt_critic", "opt_alpha"):
+            a[k].zero_grad()
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip)
+        for k in ("opt_actor", "opt_critic", "opt_alpha"):
+            a[k].step()
+        a["updater"].step()
+        return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_qvalue"].detach())}
+
+    parts = {"actor": a["actor"], "behaviour": behaviour, "noise": None,
+             "modules": {"loss": loss, "opt_actor": a["opt_actor"], "opt_critic": a["opt_critic"],
+                         "opt_alpha": a["opt_alpha"]}}
+    return C.run_off_policy(AGENT, cfg, parts, update, out, resume=resume, progress=progress, log=log, rerun=rerun)

@@ -1,0 +1,86 @@
+"""avcbench train AGENT --plant P [--steps N] [--seed S] [--out CKPT] [--resume] [--set KEY=VALUE ...]
+[--rerun FILE] [--json]
+
+Trains ddpg, td3, sac or ppo (agents/NAME.py) on a plant. Writes the training checkpoint CKPT (config,
+networks, optimizers, counters), the actor file beside it (CKPT with suffix .pt: what
+``avcbench evaluate PATH`` runs) and the learning curve (.curve.csv, .curve.png). Progress bar on
+stderr. Checkpoints are written atomically: Ctrl-C leaves the last complete one."""
+from __future__ import annotations
+
+import click
+
+from bench.cliutil import emit_json, info
+
+AGENTS = {"ddpg": ("agents.ddpg", "DDPGConfig"), "td3": ("agents.td3", "TD3Config"),
+          "sac": ("agents.sac", "SACConfig"), "ppo": ("agents.ppo", "PPOConfig")}
+
+
+def _parse_sets(cls, sets) -> dict:
+    import dataclasses
+    import json
+
+    from plants.errors import BadInput
+
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for item in sets:
+        key, eq, val = item.partition("=")
+        if not eq or key not in fields:
+            raise BadInput(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        try:
+            out[key] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key] = val
+    return out
+
+
+@click.command(name="train")
+@click.argument("agent")
+@click.option("--plant", default="fir", show_default=True, help="Plant to train on (perturbed:TIER: a member per row).")
+@click.option("--steps", default=None, type=int, help="Plant-steps (transitions over all rows) to train for.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of networks, env and exploration.")
+@click.option("--out", "out", default=None, type=click.Path(dir_okay=False), help="Checkpoint path [runs/AGENT-PLANT-sSEED.ckpt].")
+@click.option("--resume", is_flag=True, help="Continue from --out (networks, optimizers, counters; the replay buffer refills).")
+@click.option("--set", "sets", multiple=True, help="Override a config field, e.g. --set gamma=0.9 (repeatable).")
+@click.option("--max-minutes", default=None, type=float, help="Stop after this much training wall time.")
+@click.option("--rerun", "rerun_file", default=None, type=click.Path(dir_okay=False), help="Log the curve to a rerun recording (.rrd).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
+def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_file, quiet, as_json):
+    """Train an RL agent (ddpg, td3, sac, ppo) on a plant."""
+    import importlib
+    from pathlib import Path
+
+    from plants.errors import BadInput
+    from plants.registry import parse_plant_name
+
+    if agent not in AGENTS:
+        raise BadInput(f"unknown agent {agent!r}; accepted: {', '.join(AGENTS)}")
+    parse_plant_name(plant)
+    if steps is not None and steps <= 0:
+        raise BadInput(f"--steps must be > 0, got {steps}")
+    mod_name, cls_name = AGENTS[agent]
+    mod = importlib.import_module(mod_name)
+    cls = getattr(mod, cls_name)
+    kw = _parse_sets(cls, sets)
+    kw.update(plant=plant, seed=seed)
+    if steps is not None:
+        kw["total_steps"] = steps
+    if max_minutes is not None:
+        kw["max_wall_s"] = 60.0 * max_minutes
+    out = Path(out or f"runs/{agent}-{plant.replace(':', '_').replace('/', '_')}-s{seed}.ckpt")
+    if resume:
+        from agents.rl_common import config_from_dict, load_checkpoint
+
+        ck = load_checkpoint(out, agent)
+        saved = dict(ck["config"])
+        saved.update({k: v for k, v in kw.items() if k in ("total_steps", "max_wall_s")})
+        cfg = config_from_dict(cls, saved, where=str(out))
+    else:
+        cfg = cls(**kw)
+    info(f"training {agent} on {plant}, seed {seed} -> {out}")
+    result = mod.train(cfg, out, resume=resume, progress=not quiet, rerun=rerun_file)
+    info(f"wrote {result['checkpoint']}, {result['actor_file']} ({result['wall_s']:.0f} s, "
+         f"{result['steps_per_s']:.3g} steps/s, {result['updates_per_s']:.3g} updates/s)")
+    if as_json:
+        emit_json(result)

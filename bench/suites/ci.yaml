@@ -1,0 +1,55 @@
+# The CI suite: every shipped controller (classical and the shipped policies, no training) on the
+# identified plant, the rig emulator, one member of each perturbation tier and the ODE model.
+# `.ci/run` regenerates this leaderboard (`avcbench bench ci --check`) and fails when a number moves
+# beyond the tolerance of bench/check.py or a controller falls below its floor.
+#
+# Budget: 10 s scored after 2 s warm-up per cell (the paper scores 30 s; 10 s still holds 4 Welch
+# segments of 4096 samples), about 200 cells, under 10 minutes on 2 cores; a warm-cache re-run
+# takes seconds.
+description: >-
+  Every controller is designed (or was trained) on the identified `fir` plant; on `rig`, `ode` and the
+  perturbed members it runs on a plant that is not its model (a mismatch, as on hardware).
+  Scored on 10 s after a 2 s warm-up (the paper: 30 s), one exciter seed.
+
+# Flip to true once every controller below exists: then a missing one fails the suite before it runs.
+require_all: false
+
+evaluation: {seconds: 10, warmup: 2, model: fir}
+
+grids:
+  # the identified plant and the rig emulator (emulated experiments), the paper's four scenarios
+  - controllers: [none, fxlms, fxlms-fb, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+    plants: [fir]
+    scenarios: [sim1, exp2, exp3, noise]
+    seeds: [0]
+  - controllers: [none, fxlms, fxlms-fb, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]   # lqr: simulation only
+    plants: [rig]
+    scenarios: [sim1, exp2, exp3, noise]
+    seeds: [0]
+  # plant mismatch: one member of each tier, and the 3-DOF model
+  - controllers: [none, fxlms, fxlms-fb, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+    plants:
+      - {perturbed: easy, members: [0]}
+      - {perturbed: medium, members: [0]}
+      - {perturbed: hard, members: [0]}
+    scenarios: [sim1, noise]
+    seeds: [0]
+  - controllers: [none, fxlms, fxlms-fb, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+    plants: [ode]
+    scenarios: [sim1]
+    seeds: [0]
+
+leaderboard:
+  title: "avcbench leaderboard (suite ci)"
+  page: README.md
+  results: results.json
+  figures: figures
+  psd:
+    - {plant: fir, scenario: sim1}
+    - {plant: rig, scenario: sim1}
+
+# Scores the shipped controllers must keep (checked by `avcbench bench ci --check`); a deliberate
+# change of a controller that lowers one must lower its floor in the same commit.
+floors:
+  - {controller: fxlms, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 60}
+  - {controller: fxlms, plant: fir, scenario: exp2, metric: worst_peak_pct, min: 60}

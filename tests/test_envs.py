@@ -1,0 +1,126 @@
+"""The batched TorchRL environment (plants/envs.py)."""
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from plants.envs import OBS_DIM, make_env
+from plants.errors import BadInput
+
+torch.set_num_threads(1)
+
+
+def _rollout(env, n, seed_actions=0):
+    g = torch.Generator().manual_seed(seed_actions)
+    td = env.reset()
+    obs = []
+    for _ in range(n):
+        td["action"] = (torch.rand(env.batch_size[0], 4, generator=g) - 0.5) * 0.4
+        out, td = env.step_and_maybe_reset(td)
+        obs.append(out["next", "observation"].clone())
+    return torch.stack(obs)
+
+
+@pytest.mark.parametrize("plant", ["fir", "ode", "rig", "perturbed:medium", "perturbed:hard:3"])
+def test_check_env_specs_passes_for_every_plant_kind(plant):
+    env = make_env(plant, batch_size=3, max_steps=8)
+    check_env_specs(env)
+    assert env.observation_spec["observation"].shape[-1] == OBS_DIM == 200
+
+
+def test_fir_env_step_equals_the_numpy_plant_and_reward_is_minus_sum_of_squares():
+    from plants.fir import load_fir_plant
+
+    env = make_env("fir", batch_size=2, scenario="sim1", seed=1, dtype=torch.float64)
+    seen = []
+    orig = env._exc.next
+    env._exc.next = lambda: seen.append(orig().copy()) or seen[-1]
+    plant = load_fir_plant(batch_size=2)
+    td = env.reset()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(80):
+        td["action"] = torch.randn(2, 4, generator=g, dtype=torch.float64) * 0.3
+        out = env.step(td)
+        y = plant.step(np.concatenate([seen[-1][:, None], td["action"].numpy()], 1))
+        np.testing.assert_allclose(out["next", "observation"][:, :4].numpy(), y, atol=1e-10)
+        np.testing.assert_allclose(out["next", "reward"].numpy()[:, 0], -(y**2).sum(1), atol=1e-10)
+        td = out["next"].clone()
+        td["observation"] = out["next", "observation"]
+
+
+def test_observation_is_newest_first_time_major():
+    env = make_env("fir", batch_size=1, scenario="sim1")
+    o = _rollout(env, 3)
+    # lag-1 block of step 3 is the lag-0 block of step 2
+    assert torch.equal(o[2][0, 4:8], o[1][0, 0:4])
+    assert torch.equal(o[2][0, 8:12], o[0][0, 0:4])
+    assert torch.all(o[2][0, 12:] == 0)
+
+
+def test_same_seed_same_rollout_other_seed_different():
+    a = _rollout(make_env("fir", batch_size=2, scenario="noise", seed=5), 50)
+    b = _rollout(make_env("fir", batch_size=2, scenario="noise", seed=5), 50)
+    c = _rollout(make_env("fir", batch_size=2, scenario="noise", seed=6), 50)
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_partial_reset_resets_only_the_flagged_rows():
+    env = make_env("fir", batch_size=3, scenario="noise", seed=0)
+    td = env.reset()
+    for _ in range(20):
+        td["action"] = torch.zeros(3, 4)
+        td = env.step(td)["next"].clone()
+    before = td["observation"].clone()
+    reset_td = td.clone()
+    reset_td["_reset"] = torch.tensor([[False], [True], [False]])
+    after = env.reset(reset_td)
+    assert torch.all(after["observation"][1] == 0) and int(after["step_count"][1]) == 0
+    assert torch.equal(after["observation"][0], before[0]) and torch.equal(after["observation"][2], before[2])
+
+
+def test_episodes_truncate_at_max_steps_and_restart():
+    env = make_env("fir", batch_size=2, max_steps=5)
+    td = env.reset()
+    dones = []
+    for _ in range(7):
+        td["action"] = torch.zeros(2, 4)
+        out, td = env.step_and_maybe_reset(td)
+        dones.append(bool(out["next", "truncated"].all()))
+        assert not out["next", "terminated"].any()
+    assert dones == [False, False, False, False, True, False, False]
+
+
+def test_nan_action_is_refused_and_leaves_the_state_alone():
+    env = make_env("fir", batch_size=2)
+    td = env.reset()
+    td["action"] = torch.zeros(2, 4)
+    td = env.step(td)["next"].clone()
+    obs = td["observation"].clone()
+    td["action"] = torch.tensor([[0.0, 0, 0, 0], [float("nan"), 0, 0, 0]])
+    with pytest.raises(BadInput, match="NaN"):
+        env.step(td)
+    assert torch.equal(env._s.obs, obs)
+
+
+def test_perturbed_tier_draws_a_member_per_row_and_redraws_at_reset():
+    env = make_env("perturbed:medium", batch_size=2, seed=0)
+    w0 = env._wT.clone()
+    assert not torch.allclose(w0[0], w0[1])
+    env.reset()
+    assert not torch.allclose(env._wT, w0)
+
+
+def test_unknown_option_and_bad_names_are_bad_input():
+    with pytest.raises(BadInput, match="unknown option"):
+        make_env("fir", episode_len=3)
+    with pytest.raises(BadInput):
+        make_env("nonsense")
+    with pytest.raises(BadInput):
+        make_env("fir", scenario="tones:52,abc")
+
+
+def test_random_tones_stay_in_band():
+    env = make_env("fir", batch_size=4, scenario="noise", random_tones=2)
+    f = env.exciter_info()["freqs_hz"]
+    assert f.shape == (4, 2) and np.all((f >= 50) & (f <= 60))

@@ -1,0 +1,235 @@
+"""avcbench export: the generated C kernel equals PyTorch (and the Python linear references) within
+1e-5 V, builds warning-free at -O0/-O2/-O3 and under sanitizers, allocates nothing, refuses bad input,
+and is deterministic."""
+from __future__ import annotations
+
+import filecmp
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.signal as sig
+import torch
+
+from agents.mlp import ActorMLP, save_actor
+from bench.cli import main as cli_main
+from deploy import export as dexport
+from deploy.linear_c import export_fir_bank, export_state_space
+
+pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc") is None,
+                                reason="needs make and a C compiler")
+TOL_V = 1e-5
+
+
+def run_cli(*args: str) -> int:
+    try:
+        cli_main(list(args))
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+def make(folder: Path, *targets: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(["make", "-s", "-C", str(folder), *targets], capture_output=True, text=True, timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def errors_reported(stdout: str) -> list[float]:
+    return [float(m) for m in re.findall(r"^max_abs_err_v=(\S+)", stdout, re.M)]
+
+
+def actor_file(folder: Path, hidden, seed: int, name: str) -> Path:
+    torch.manual_seed(seed)
+    path = folder / f"{name}.pt"
+    save_actor(path, ActorMLP(hidden=hidden, obs_scale=20.0), "ddpg", {"command": "test", "seed": seed})
+    return path
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("export")
+
+
+@pytest.fixture(scope="module")
+def small(work) -> Path:
+    """A small actor (200 -> 16 -> 16 -> 4) exported through the command line with 10,000 steps."""
+    out = work / "small"
+    assert run_cli("export", str(actor_file(work, (16, 16), 1, "small")), "--out", str(out)) == 0
+    return out
+
+
+def test_small_actor_equals_pytorch_at_O0_O2_and_native(small):
+    proc = make(small, "test")
+    errs = errors_reported(proc.stdout)
+    assert len(errs) == 3 and max(errs) <= TOL_V, proc.stdout
+    assert proc.stdout.count("checks=passed") == 3  # includes the NaN/inf, reentrancy and NULL checks
+    manifest = json.loads((small / "manifest.json").read_text())
+    assert manifest["vector_steps"] == 10_000 and manifest["vector_drive_rms_v"] > 1e-2  # not a trivial signal
+
+
+def test_paper_sized_actor_equals_pytorch(work):
+    out = work / "paper"
+    manifest = dexport.export_controller(str(actor_file(work, (200, 200, 200), 2, "paper")), out)
+    assert manifest["weights_bytes"] == 485_616 and manifest["macs_per_step"] == 120_800
+    errs = errors_reported(make(out, "test").stdout)
+    assert len(errs) == 3 and max(errs) <= TOL_V
+
+
+def test_sanitizer_build_passes(small, tmp_path):
+    probe = tmp_path / "p.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    if subprocess.run(["cc", "-fsanitize=address,undefined", str(probe), "-o", str(tmp_path / "p")],
+                      capture_output=True).returncode != 0:
+        pytest.skip("this compiler has no AddressSanitizer/UBSan runtime")
+    proc = make(small, "sanitize")
+    assert errors_reported(proc.stdout)[0] <= TOL_V and "checks=passed" in proc.stdout
+
+
+def test_bench_prints_latency_naive_and_footprint(small):
+    out = make(small, "bench", "HOT_STEPS=2000", "LOOP_STEPS=100").stdout
+    line = re.search(r"^median_us=(\S+) p99_us=(\S+) max_us=(\S+) naive_median_us=(\S+)$", out, re.M)
+    assert line, out
+    median, p99, worst, naive = map(float, line.groups())
+    assert 0 < median <= p99 <= worst and naive > 0
+    assert re.search(r"^loop_median_us=\S+ loop_p99_us=\S+ loop_max_us=\S+", out, re.M)
+    assert int(re.search(r"state_bytes=(\d+)", out).group(1)) > 0
+    assert int(re.search(r"stack_bytes=(\d+)", out).group(1)) <= 4096
+    assert float(re.search(r"fast_tanh_max_err=(\S+)", out).group(1)) < 1e-6
+
+
+def test_kernel_object_needs_no_heap_and_only_libm(small, tmp_path):
+    obj = tmp_path / "k.o"
+    subprocess.run(["cc", "-std=c99", "-O2", "-c", str(small / "avc.c"), "-o", str(obj)], check=True)
+    undefined = set(subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True, check=True).stdout.split()) - {"U"}
+    assert undefined <= {"tanhf", "memset", "memcpy"}, undefined
+
+
+def test_a_wrong_expected_value_fails_the_test_bench(small, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(small, bad, ignore=shutil.ignore_patterns("build"))
+    text = (bad / "avc_vectors.c").read_text()
+    head, rows = text.split("const float avc_vec_out", 1)
+    first = re.search(r"\{(-?0x[0-9a-f.]+p[-+]\d+f)", rows)  # first expected drive, step 0
+    value = float.fromhex(first.group(1)[:-1]) + 3e-5
+    rows = rows[:first.start(1)] + float(np.float32(value)).hex() + "f" + rows[first.end(1):]
+    (bad / "avc_vectors.c").write_text(head + "const float avc_vec_out" + rows)
+    proc = make(bad, "build/test_O2")
+    run = subprocess.run([str(bad / "build" / "test_O2")], capture_output=True, text=True)
+    assert run.returncode != 0 and "checks=FAILED" in run.stdout, proc.stdout + run.stdout
+
+
+def test_export_is_deterministic(work, tmp_path):
+    path = actor_file(work, (16, 16), 3, "det")
+    for k in (1, 2):
+        dexport.export_controller(str(path), tmp_path / f"run{k}", steps=2000, prefix="det")
+    names = sorted(p.name for p in (tmp_path / "run1").iterdir())
+    match, mismatch, errors = filecmp.cmpfiles(tmp_path / "run1", tmp_path / "run2", names, shallow=False)
+    assert mismatch == [] and errors == [] and len(match) == len(names) >= 10
+
+
+def test_bad_inputs_exit_2_and_write_nothing(work, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    assert run_cli("export", str(tmp_path / "no_such.pt"), "--out", str(out)) == 2
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(actor_file(work, (16, 16), 4, "c").read_bytes()[:500])
+    assert run_cli("export", str(corrupt), "--out", str(out)) == 2
+    stochastic = tmp_path / "sac_stochastic.pt"
+    torch.save({"format": "avcbench-actor-v1", "agent": "sac", "obs_dim": 200, "act_dim": 4, "hidden": [16],
+                "activation": "tanh", "obs_scale": 1.0, "action_scale_v": 2.0,
+                "state_dict": ActorMLP(act_dim=8, hidden=(16,)).state_dict(), "provenance": {}}, stochastic)
+    assert run_cli("export", str(stochastic), "--out", str(out)) == 2
+    monkeypatch.setattr(dexport, "policies_dir", lambda: tmp_path / "empty")
+    assert run_cli("export", "td3", "--out", str(out)) == 2
+    assert run_cli("export", "--top", "--results", str(tmp_path / "none.json"), "--out", str(out)) == 2
+    assert run_cli("export", str(corrupt), "--out", str(out), "--prefix", "Bad-Prefix") == 2
+    assert not out.exists()
+
+
+def test_cli_subprocess_reports_one_line_for_an_unknown_checkpoint(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "bench.cli", "export", "nonsense", "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "nonsense" in proc.stderr
+
+
+def test_top_controller_is_the_best_worst_case_on_rig_sim1(tmp_path):
+    def rec(*reductions):
+        return {"psd_peaks": [{"sensor": 1, "freq_hz": 55.0, "reduction_pct": r} for r in reductions]}
+    results = {"ddpg": {"rig": {"sim1": rec(90, 10)}, "fir": {"sim1": rec(99)}},
+               "td3": {"rig": {"sim1": rec(40, 35)}},
+               "bound": {"rig": {"sim1": rec(100, 100)}},  # not exportable
+               "sac": {"rig": {"exp2": rec(99, 99)}}}       # another scenario
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"results": results}))
+    assert dexport.top_controller(path) == "td3"
+
+
+# ---------------------------------------------------------------------------------------------------
+# linear controllers: random stable systems against scipy references
+
+def f32(a):
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+
+def test_state_space_kernel_equals_dlsim(tmp_path):
+    rng = np.random.default_rng(5)
+    nx, steps = 10, 10_000
+    A = rng.standard_normal((nx, nx))
+    A *= 0.97 / np.max(np.abs(np.linalg.eigvals(A)))
+    B, C, D = rng.standard_normal((nx, 5)), 0.2 * rng.standard_normal((4, nx)), 0.1 * rng.standard_normal((4, 5))
+    v = f32(0.3 * rng.standard_normal((steps, 5)))
+    _, u, _ = sig.dlsim((A, B, C, D, 1.0), v)
+    assert np.abs(u).max() > 2.0  # the clamp is exercised
+    export_state_space(A, B, C, D, tmp_path / "ss", "lqg-test", v, u, prefix="lqg")
+    proc = make(tmp_path / "ss", "test")
+    assert max(errors_reported(proc.stdout)) <= TOL_V and proc.stdout.count("checks=passed") == 3
+
+
+def test_fir_bank_feed_forward_equals_lfilter_and_is_fast(tmp_path):
+    rng = np.random.default_rng(6)
+    steps = 10_000
+    W = 0.1 * rng.standard_normal((4, 1, 64))
+    x0 = f32(np.sin(2 * np.pi * 55 * np.arange(steps) / 1000) + 0.1 * rng.standard_normal(steps))
+    u = np.stack([sig.lfilter(W[o, 0], [1.0], x0) for o in range(4)], axis=1)
+    inputs = np.concatenate([f32(0.1 * rng.standard_normal((steps, 4))), x0[:, None]], axis=1)
+    export_fir_bank(W, tmp_path / "ff", "fxlms-test", inputs, u, source="reference")
+    assert max(errors_reported(make(tmp_path / "ff", "test").stdout)) <= TOL_V
+    out = make(tmp_path / "ff", "bench", "HOT_STEPS=5000", "LOOP_STEPS=100").stdout
+    assert float(re.search(r"^median_us=(\S+)", out, re.M).group(1)) <= 2.0
+
+
+def test_fir_bank_imc_equals_a_numpy_reference(tmp_path):
+    rng = np.random.default_rng(7)
+    steps, taps, gtaps = 10_000, 32, 16
+    W = 0.3 * rng.standard_normal((4, 4, taps)) * np.exp(-np.arange(taps) / 8)
+    G = 0.2 * rng.standard_normal((4, 4, gtaps)) * np.exp(-np.arange(gtaps) / 4)
+    y = f32(0.4 * rng.standard_normal((steps, 4)))
+    s_hist, u_hist = np.zeros((taps, 4)), np.zeros((gtaps, 4))  # newest first
+    u = np.zeros((steps, 4))
+    for n in range(steps):
+        s = y[n] - np.einsum("jak,ka->j", G, u_hist)
+        s_hist = np.roll(s_hist, 1, axis=0)
+        s_hist[0] = s
+        u[n] = np.clip(np.einsum("oik,ki->o", W, s_hist), -2.0, 2.0)
+        u_hist = np.roll(u_hist, 1, axis=0)
+        u_hist[0] = u[n]
+    assert np.abs(u).max() == 2.0  # clamped drives feed the model, as in the kernel
+    export_fir_bank(W, tmp_path / "imc", "fxlms-fb-test", y, u, source="sensors", secondary=G)
+    assert max(errors_reported(make(tmp_path / "imc", "test").stdout)) <= TOL_V
+
+
+def test_unstable_or_misshaped_linear_controllers_are_refused(tmp_path):
+    from plants.errors import BadInput
+
+    v = np.zeros((1000, 4))
+    with pytest.raises(BadInput, match="unit circle"):
+        export_state_space(1.5 * np.eye(2), np.ones((2, 4)), np.ones((4, 2)), np.zeros((4, 4)), tmp_path / "x", "bad", v, v)
+    with pytest.raises(BadInput, match="shape"):
+        export_fir_bank(np.ones((3, 1, 8)), tmp_path / "x", "bad", np.zeros((1000, 5)), v)
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,130 @@
+"""FxLMS (feed-forward) and feedback FxLMS: oracle-style checks against the Wiener optimum."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.base import DesignContext
+from agents.fxlms import FxLMS
+from agents.fxlms_fb import FeedbackFxLMS
+from agents.linear_models import plant_responses, wiener_feedforward
+from bench.evaluate import run_loop
+from plants.errors import BadInput
+from plants.fir import FIRPlant
+
+RNG = np.random.default_rng(1234)
+TAPS = 12
+
+
+def known_plant(sign: float = 1.0, delay: int = 1) -> np.ndarray:
+    """(4, 5, 8) taps: random primary paths; secondary paths sign * (diagonal-dominant, delayed)."""
+    rng = np.random.default_rng(7)
+    w = np.zeros((4, 5, 8))
+    w[:, 0, :] = rng.normal(0, 0.3, (4, 8))
+    for j in range(4):
+        for a in range(4):
+            g = 1.0 if a == j else 0.15
+            w[j, 1 + a, delay:delay + 2] = sign * g * np.array([1.0, 0.4])
+    return w
+
+
+def white_reference(n: int, seed: int = 0) -> np.ndarray:
+    return 0.3 * np.random.default_rng(seed).standard_normal((1, n))
+
+
+def ms(run, start):
+    return float(np.mean(run.sensors[:, start:] ** 2))
+
+
+def test_unknown_option_and_bad_secondary_path_are_refused():
+    with pytest.raises(BadInput, match="unknown option 'mew'"):
+        FxLMS(DesignContext(options={"mew": 0.1}))
+    with pytest.raises(BadInput, match=r"shape \(4 sensors, 4 actuators, N\)"):
+        FxLMS(secondary_path=np.zeros((4, 5, 10)))
+    with pytest.raises(BadInput, match="NaN"):
+        FeedbackFxLMS(secondary_path=np.full((4, 4, 10), np.nan))
+    with pytest.raises(BadInput, match="must be a float"):
+        FxLMS(DesignContext(options={"mu": "fast"}))
+
+
+def test_fxlms_converges_to_the_wiener_solution():
+    w = known_plant()
+    n = 12000
+    x0 = white_reference(n)
+    d, r = plant_responses(FIRPlant(w), x0)
+    w_opt, ms_opt = wiener_feedforward(d, r, TAPS, start=50)
+    ctrl = FxLMS(DesignContext(options={"taps": TAPS, "mu": 0.1}), secondary_path=w[:, 1:])
+    run = run_loop(FIRPlant(w), ctrl, x0)
+    learned = ctrl.frozen_filters()[0]                                    # (4, taps)
+    coef_err = np.linalg.norm(learned - w_opt.T) / np.linalg.norm(w_opt)
+    assert coef_err < 0.1, coef_err
+    residual = ms(run, n - 2000)
+    uncontrolled = float(np.mean(d[:, n - 2000:] ** 2))
+    assert residual < ms_opt + 0.02 * uncontrolled, (residual, ms_opt, uncontrolled)
+    assert not ctrl.info()["diverged"]
+
+
+def test_filtered_x_is_needed_where_plain_lms_fails():
+    """Secondary paths with a sign flip and 3 samples of delay: FxLMS (reference filtered by the
+    estimate) converges; plain LMS (estimate = identity, reference unfiltered) diverges."""
+    w = known_plant(sign=-1.0, delay=3)
+    x0 = white_reference(8000, seed=3)
+    unc = run_loop(FIRPlant(w), None, x0)
+    d, r = plant_responses(FIRPlant(w), x0)
+    _, ms_opt = wiener_feedforward(d, r, TAPS, start=50)
+    fx = FxLMS(DesignContext(options={"taps": TAPS, "mu": 0.1}), secondary_path=w[:, 1:])
+    good = run_loop(FIRPlant(w), fx, x0)
+    identity = np.zeros((4, 4, 1))
+    identity[np.arange(4), np.arange(4), 0] = 1.0
+    plain = FxLMS(DesignContext(options={"taps": TAPS, "mu": 0.1}), secondary_path=identity)
+    bad = run_loop(FIRPlant(w), plain, x0)
+    assert ms_opt < 0.7 * ms(unc, 6000)          # there is something to gain
+    assert ms(good, 6000) < ms_opt + 0.03 * ms(unc, 6000)
+    assert plain.info()["diverged"] or ms(bad, 6000) > ms(unc, 6000)
+    assert np.all(np.isfinite(bad.drives))
+
+
+def test_divergent_step_size_is_reported_and_bounded():
+    w = known_plant()
+    x0 = white_reference(3000, seed=5)
+    ctrl = FxLMS(DesignContext(options={"taps": TAPS, "mu": 2.0, "normalised": False}), secondary_path=w[:, 1:])
+    run = run_loop(FIRPlant(w), ctrl, x0)
+    assert ctrl.info()["diverged"] is True
+    assert np.all(np.isfinite(run.drives)) and np.all(np.isfinite(run.sensors))
+    assert run.stable.all()                      # the guard acted before the loop went unbounded
+    assert np.all(run.drives[:, -100:] == 0.0)   # the row was zeroed and frozen
+
+
+def test_feedback_fxlms_cancels_a_tonal_disturbance_from_the_sensors_only():
+    w = known_plant()
+    t = np.arange(8000) / 1000.0
+    x0 = (0.4 * np.sin(2 * np.pi * 52 * t) + 0.3 * np.sin(2 * np.pi * 58 * t + 1.0))[None]
+    unc = run_loop(FIRPlant(w), None, x0)
+    ctrl = FeedbackFxLMS(DesignContext(options={"taps": 16, "mu": 0.1}), secondary_path=w[:, 1:])
+    assert ctrl.uses_reference is False
+    run = run_loop(FIRPlant(w), ctrl, x0)
+    assert ms(run, 6000) < 0.01 * ms(unc, 6000)
+
+
+@pytest.mark.parametrize("cls", [FxLMS, FeedbackFxLMS])
+def test_frozen_realisation_reproduces_the_frozen_controller(cls):
+    w = known_plant()
+    x0 = white_reference(3000, seed=9)
+    ctrl = cls(DesignContext(options={"taps": 6, "mu": 0.02}), secondary_path=w[:, 1:])
+    run_loop(FIRPlant(w), ctrl, x0)
+    learned = ctrl.core.w.copy()
+    assert np.abs(learned).max() > 0
+    ctrl.reset(1)
+    ctrl.core.w[:] = learned
+    ctrl.freeze()
+    a, b, c, d = ctrl.frozen_state_space()
+    rng = np.random.default_rng(2)
+    q = np.zeros(a.shape[0])
+    for _ in range(300):
+        y = 0.01 * rng.standard_normal(4)
+        x = 0.1 * rng.standard_normal()
+        v = np.concatenate([y, [x]]) if cls.uses_reference else y
+        u_ss = c @ q + d @ v
+        q = a @ q + b @ v
+        u = ctrl.step(y[None], np.array([x]) if cls.uses_reference else None)[0]
+        np.testing.assert_allclose(u, u_ss, atol=1e-10)

@@ -1,0 +1,123 @@
+"""RL agents (agents/ddpg.py, td3.py, sac.py, ppo.py), their checkpoints, and the shipped policies."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agents import rl_common as C
+from agents.mlp import actor_hash, load_actor
+from plants.errors import BadInput
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(num_envs=8, total_steps=800, eval_every_steps=400, eval_seconds=0.5, curve_every_steps=80,
+            threads=1, reward_scale=20.0, checkpoint_every_s=1e9)
+OFF = dict(learning_starts=160, batch_size=32, buffer_size=5000, explore_anneal_steps=400)
+
+
+def _train(agent, tmp_path, **kw):
+    import importlib
+
+    mod = importlib.import_module(f"agents.{agent}")
+    cls = {"ddpg": "DDPGConfig", "td3": "TD3Config", "sac": "SACConfig", "ppo": "PPOConfig"}[agent]
+    extra = dict(rollout_steps=20, minibatch=40, epochs=2) if agent == "ppo" else OFF
+    cfg = getattr(mod, cls)(**{**TINY, **extra, **kw})
+    out = tmp_path / f"{agent}.ckpt"
+    res = mod.train(cfg, out, progress=False)
+    return res, out, cfg
+
+
+@pytest.mark.parametrize("agent", ["ddpg", "td3", "sac", "ppo"])
+def test_each_agent_trains_end_to_end_and_its_loss_moves(agent, tmp_path):
+    res, out, _ = _train(agent, tmp_path)
+    assert res["plant_steps"] >= 800 and res["updates"] > 0
+    rows = C.Curve(C.load_checkpoint(out, agent)["extra"]["curve"]).rows
+    crit = [r["loss_critic"] for r in rows if r["loss_critic"] != ""]
+    assert len(crit) >= 2 and len(set(np.round(crit, 9))) > 1
+    actor, meta = load_actor(C.actor_file_for(out))
+    assert meta["agent"] == agent and meta["provenance"]["seed"] == 0
+    assert out.with_suffix(".curve.csv").is_file() and out.with_suffix(".curve.png").is_file()
+
+
+def test_a_seeded_run_is_repeatable(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _, out_a, _ = _train("ddpg", tmp_path / "a", seed=3)
+    _, out_b, _ = _train("ddpg", tmp_path / "b", seed=3)
+    a, _ = load_actor(C.actor_file_for(out_a))
+    b, _ = load_actor(C.actor_file_for(out_b))
+    assert actor_hash(a) == actor_hash(b)
+
+
+def test_checkpoint_round_trips_and_resume_continues(tmp_path):
+    from agents.ddpg import DDPGConfig, make_agent
+
+    res, out, cfg = _train("ddpg", tmp_path, select="final")
+    ck = C.load_checkpoint(out, "ddpg")
+    fresh = make_agent(DDPGConfig(**ck["config"]))
+    fresh["loss"].load_state_dict(ck["state"]["loss"])
+    shipped, _ = load_actor(C.actor_file_for(out))
+    obs = torch.randn(16, 200) * 0.1
+    fresh["loss"].actor_network_params.to_module(fresh["loss"].actor_network)
+    np.testing.assert_allclose(fresh["actor"](obs).detach().numpy(), shipped(obs).detach().numpy(), atol=1e-6)
+    from agents.ddpg import train
+
+    res2 = train(DDPGConfig(**{**ck["config"], "total_steps": 1200}), out, resume=True, progress=False)
+    assert res2["plant_steps"] >= 1200
+
+
+def test_actions_never_leave_two_volts():
+    actor = C.make_actor(C.CommonConfig())
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.normal_(0, 3)
+    a = C.act(actor, np.random.default_rng(0).normal(0, 100, (64, 200)))
+    assert np.all(np.abs(a) <= 2.0)
+
+
+def test_bad_checkpoints_and_observations_are_bad_input(tmp_path):
+    res, out, _ = _train("ddpg", tmp_path)
+    with pytest.raises(BadInput, match="agent 'ddpg', not 'td3'"):
+        C.load_checkpoint(out, "td3")
+    broken = tmp_path / "broken.ckpt"
+    broken.write_bytes(out.read_bytes()[:1000])
+    with pytest.raises(BadInput, match="not a readable checkpoint"):
+        C.load_checkpoint(broken, "ddpg")
+    with pytest.raises(BadInput, match="200 values"):
+        C.act(C.make_actor(C.CommonConfig()), np.zeros((2, 199)))
+
+
+def test_train_command_refuses_an_unknown_agent_with_exit_status_2():
+    p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "a2c", "--plant", "fir"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "unknown agent 'a2c'" in p.stderr
+
+
+def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
+    _, out, _ = _train("ddpg", tmp_path)
+    p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "td3", "--out", str(out), "--resume"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "not 'td3'" in p.stderr
+
+
+SHIPPED = [n for n in ("ddpg", "td3", "sac", "ppo") if (ROOT / "agents" / "policies" / f"{n}.pt").is_file()]
+
+
+def test_the_paper_agent_ddpg_is_shipped():
+    assert "ddpg" in SHIPPED
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_policy_reduces_every_sensor_rms_on_sim1(name):
+    from agents.mlp import ActorController
+    from bench.evaluate import evaluate
+
+    actor, meta = load_actor(ROOT / "agents" / "policies" / f"{name}.pt")
+    assert meta["provenance"]["command"] and "wall_time_s" in meta["provenance"]
+    ev = evaluate(ActorController(actor, name), plant="fir", scenario="sim1", seconds=5.0, warmup=1.0)
+    res = ev.results[0]
+    assert res["stable"]
+    assert all(r > 0 for r in res["rms"]["reduction_pct"]), res["rms"]["reduction_pct"]

@@ -1,0 +1,206 @@
+"""Suite files: the shipped suites parse into the grids they promise, and every kind of bad suite is
+refused before anything runs, with the file and the offending line."""
+from __future__ import annotations
+
+import textwrap
+
+import pytest
+
+from agents import registry
+from bench.suite import load_suite
+from plants.errors import BadInput
+
+CONTRACT_CONTROLLERS = ["none", "fxlms", "fxlms-fb", "lqr", "lqg", "bound", "ddpg", "td3", "sac", "ppo",
+                        "ddpg-dr", "td3-dr"]
+
+
+def write(tmp_path, text: str, name: str = "s.yaml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text).lstrip("\n"))
+    return p
+
+
+GOOD = """
+evaluation: {seconds: 1, warmup: 0.5}
+grids:
+  - controllers: [none]
+    plants: [fir]
+    scenarios: [sim1]
+    seeds: [0]
+"""
+
+
+def refused(path, line: int, *words):
+    with pytest.raises(BadInput) as exc:
+        load_suite(path)
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}:{line}:"), msg
+    for w in words:
+        assert w in msg, msg
+    return msg
+
+
+def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_tiers():
+    s = load_suite("ci")
+    assert [c.label for c in s.controllers] == CONTRACT_CONTROLLERS
+    assert {"fir", "rig", "ode"} <= set(s.plants)
+    assert {p.split(":")[1] for p in s.plants if p.startswith("perturbed:")} == {"easy", "medium", "hard"}
+    assert set(s.scenarios) == {"sim1", "exp2", "exp3", "noise"}
+    assert not any(c.label == "lqr" and c.plant == "rig" for c in s.cells)   # lqr is simulation-only
+    assert all(c.evaluation.seconds == 10 and c.evaluation.warmup == 2 for c in s.cells)
+    assert len(s.cells) == len(set(s.cells))
+
+
+@pytest.mark.parametrize("name", ["full", "robustness", "sim2real"])
+def test_the_other_shipped_suites_parse(name):
+    s = load_suite(name)
+    assert s.cells and s.name == name
+
+
+def test_robustness_suite_has_32_fixed_members_per_tier():
+    s = load_suite("robustness")
+    for tier in ("easy", "medium", "hard"):
+        members = {p for p in s.plants if p.startswith(f"perturbed:{tier}:")}
+        assert members == {f"perturbed:{tier}:{k}" for k in range(32)}
+
+
+def test_full_suite_retrains_the_agents_over_three_training_seeds():
+    s = load_suite("full")
+    trained = [c for c in s.controllers if c.train]
+    assert {c.train.agent for c in trained} == {"ddpg", "td3", "sac", "ppo"}
+    assert all(c.train_seeds == (0, 1, 2) and c.train.steps > 0 for c in trained)
+
+
+def test_a_grid_is_the_product_of_its_lists_and_duplicates_run_once(tmp_path):
+    p = write(tmp_path, """
+        grids:
+          - controllers: [none]
+            plants: [fir, {perturbed: medium, members: 2, first: 5}]
+            scenarios: [sim1, noise]
+            seeds: {first: 3, count: 2}
+          - controllers: [none]
+            plants: [fir]
+            scenarios: [sim1]
+            seeds: [3]
+        """)
+    s = load_suite(p)
+    assert len(s.cells) == 3 * 2 * 2
+    assert s.plants == ["fir", "perturbed:medium:5", "perturbed:medium:6"]
+    assert sorted({c.seed for c in s.cells}) == [3, 4]
+
+
+def test_a_misspelt_key_is_refused_with_its_line(tmp_path):
+    p = write(tmp_path, GOOD.replace("scenarios:", "scenaros:"))
+    refused(p, 5, "unknown key 'scenaros'", "did you mean 'scenarios'")
+
+
+def test_a_misspelt_evaluation_key_is_refused_with_its_line(tmp_path):
+    p = write(tmp_path, "evaluation:\n  seconds: 1\n  warmpu: 2\n" + GOOD.split("\n", 2)[2])
+    refused(p, 3, "unknown key 'warmpu'")
+
+
+def test_an_unknown_controller_is_refused_with_its_line(tmp_path):
+    p = write(tmp_path, GOOD.replace("controllers: [none]", "controllers:\n      - none\n      - fxlsm"))
+    refused(p, 5, "unknown controller 'fxlsm'")
+
+
+def test_an_unknown_plant_is_refused_with_its_line(tmp_path):
+    p = write(tmp_path, GOOD.replace("plants: [fir]", "plants: [fir, rigg]"))
+    refused(p, 4, "unknown plant 'rigg'")
+
+
+def test_an_unknown_scenario_is_refused_with_its_line(tmp_path):
+    p = write(tmp_path, GOOD.replace("scenarios: [sim1]", "scenarios: [sim9]"))
+    refused(p, 5, "unknown scenario 'sim9'")
+
+
+def test_an_unknown_tier_is_refused(tmp_path):
+    p = write(tmp_path, GOOD.replace("plants: [fir]", "plants: [{perturbed: brutal, members: 3}]"))
+    refused(p, 4, "unknown perturbation tier 'brutal'")
+
+
+@pytest.mark.parametrize("key,line", [("controllers", 3), ("plants", 4), ("scenarios", 5), ("seeds", 6)])
+def test_an_empty_list_is_refused_as_an_empty_grid(tmp_path, key, line):
+    import re
+
+    p = write(tmp_path, re.sub(rf"{key}: \[[^\]]*\]", f"{key}: []", GOOD))
+    refused(p, line, "empty")
+
+
+def test_a_suite_without_any_grid_is_refused(tmp_path):
+    p = write(tmp_path, "evaluation: {seconds: 1}\n")
+    refused(p, 1, "no grid")
+
+
+def test_a_zero_training_budget_is_refused(tmp_path):
+    p = write(tmp_path, """
+        define:
+          mine: {train: {agent: ddpg, plant: fir, steps: 0, seeds: [0]}}
+        grids:
+          - {controllers: [mine], plants: [fir], scenarios: [sim1]}
+        """)
+    refused(p, 2, "training budget")
+
+
+def test_an_unknown_agent_to_train_is_refused(tmp_path):
+    p = write(tmp_path, """
+        define:
+          mine: {train: {agent: dqn, plant: fir, steps: 10, seeds: [0]}}
+        grids:
+          - {controllers: [mine], plants: [fir], scenarios: [sim1]}
+        """)
+    refused(p, 2, "unknown agent 'dqn'")
+
+
+@pytest.mark.parametrize("seeds", ["[-1]", "[0, 0]", "[a]", "{count: 0}"])
+def test_bad_seed_lists_are_refused(tmp_path, seeds):
+    p = write(tmp_path, GOOD.replace("seeds: [0]", f"seeds: {seeds}"))
+    with pytest.raises(BadInput, match=rf"^{p}:6:"):
+        load_suite(p)
+
+
+def test_bad_evaluation_numbers_are_refused(tmp_path):
+    p = write(tmp_path, GOOD.replace("seconds: 1", "seconds: 0"))
+    refused(p, 1, "seconds must be > 0")
+
+
+def test_a_duplicate_key_is_refused(tmp_path):
+    p = write(tmp_path, GOOD.replace("    seeds: [0]", "    seeds: [0]\n    seeds: [1]"))
+    refused(p, 7, "duplicate key 'seeds'")
+
+
+def test_invalid_yaml_is_refused_with_its_line(tmp_path):
+    p = write(tmp_path, GOOD.replace("plants: [fir]", "plants: [fir"))
+    with pytest.raises(BadInput, match="not valid YAML"):
+        load_suite(p)
+
+
+def test_an_unknown_suite_name_lists_the_shipped_suites():
+    with pytest.raises(BadInput, match="shipped suites: .*ci"):
+        load_suite("no-such-suite")
+
+
+def test_a_floor_on_a_cell_the_suite_does_not_run_is_refused(tmp_path):
+    p = write(tmp_path, GOOD + "floors:\n  - {controller: none, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 0}\n")
+    refused(p, 8, "no such cell")
+
+
+def test_a_floor_with_an_unknown_metric_is_refused(tmp_path):
+    p = write(tmp_path, GOOD + "floors:\n  - {controller: none, plant: fir, scenario: sim1, metric: best, min: 0}\n")
+    refused(p, 8, "unknown floor metric 'best'")
+
+
+@pytest.fixture
+def ghost(monkeypatch):
+    """A built-in name whose module does not exist in this version (like a controller in progress)."""
+    monkeypatch.setitem(registry.BUILTIN, "ghost", "agents.ghost_not_written_yet:Ghost")
+    return "ghost"
+
+
+def test_a_missing_controller_is_unavailable_unless_the_suite_requires_all(tmp_path, ghost):
+    p = write(tmp_path, GOOD.replace("[none]", "[none, ghost]"))
+    s = load_suite(p)
+    assert "not available" in s.unavailable["ghost"]
+    assert "none" not in s.unavailable
+    p2 = write(tmp_path, "require_all: true\n" + GOOD.replace("[none]", "[none, ghost]"), "s2.yaml")
+    refused(p2, 5, "ghost", "require_all")   # line 2 is blank
