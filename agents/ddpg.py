@@ -39,7 +39,7 @@ def make_agent(cfg: DDPGConfig) -> dict:
     critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
     actor_m = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
     critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
-    loss = DDPGLoss(actor_m, critic_m, delay_actor=True, delay_value=True)
+    loss = DDPGLoss(actor_m, critic_m, delay_actor=True, delay_value=True, loss_function=cfg.loss_function)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     updater = SoftUpdate(loss, tau=cfg.tau)
     opt_actor = torch.optim.Adam(C.actor_trainables(loss.actor_network_params, cfg), lr=cfg.lr_actor)
@@ -58,8 +58,11 @@ def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log
     def behaviour(obs):
         return (actor(obs) + noise.next()).clamp(-2.0, 2.0)
 
+    n_upd = [0]
+
     def update(batch) -> dict:
         # --- the algorithm: critic to the TD(0) target, actor up the critic's gradient, targets soft ---
+        n_upd[0] += 1
         td = loss(batch)
         a["opt_critic"].zero_grad()
         a["opt_actor"].zero_grad()
@@ -67,7 +70,8 @@ def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log
         torch.nn.utils.clip_grad_norm_(a["critic"].parameters(), cfg.grad_clip)
         torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip)
         a["opt_critic"].step()
-        a["opt_actor"].step()
+        if n_upd[0] > cfg.critic_warmup_updates:
+            a["opt_actor"].step()
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_value"].detach())}
 

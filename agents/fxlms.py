@@ -57,6 +57,7 @@ class FxLMSCore:
             # t_flat[(k, c), a] = T[a, c, k]
             self._t_flat = np.ascontiguousarray(np.transpose(self.pre, (2, 1, 0)).reshape(-1, N_ACTUATORS))
         self.adapting = True
+        self.w_frozen = None   # (B or 1, taps*n_ref, 4): filters that reset() restores while frozen
         # adapt only once the filtered-reference window is full (an NLMS step on a half-empty
         # window is huge and makes the filters jump)
         self.warm_steps = self.taps + self.n_sec
@@ -65,6 +66,10 @@ class FxLMSCore:
     def reset(self, batch_size: int) -> None:
         self.batch_size = b = int(batch_size)
         self.w = np.zeros((b, self.taps * self.n_ref, N_ACTUATORS))
+        if self.w_frozen is not None:
+            require(self.w_frozen.shape[0] in (1, b),
+                    f"frozen filters of {self.w_frozen.shape[0]} rows cannot serve a batch of {b}")
+            self.w[:] = self.w_frozen
         self.v_hist = History(b, max(self.taps, self.n_sec), (self.n_ref,))
         # filtered references, sensor axis first: (B, 4 sensors, taps, n_ref, 4 actuators)
         self.r_hist = History(b, self.taps, (self.n_ref, N_ACTUATORS), lead_shape=(N_SENSORS,))
@@ -75,6 +80,12 @@ class FxLMSCore:
         self.any_diverged = False
         self.steps = 0
         self.max_abs_coef = 0.0
+
+    def freeze(self, frozen: bool = True) -> None:
+        """Stop adapting and keep the current filters across ``reset`` (frozen) or resume adapting
+        (and let ``reset`` start from zero filters again)."""
+        self.adapting = not frozen
+        self.w_frozen = self.w.copy() if frozen else None
 
     def adapt(self, e: np.ndarray) -> None:
         """One gradient step with the error e (B, 4) V of the sample the newest filtered reference
@@ -214,8 +225,9 @@ class FxLMS(Controller):
         self.core.reset(batch_size)
 
     def freeze(self, frozen: bool = True) -> None:
-        """Stop (or resume) adapting; the filters then act as a fixed linear controller."""
-        self.core.adapting = not frozen
+        """Stop (or resume) adapting; the filters then act as a fixed linear controller and
+        ``reset`` keeps them (it clears the signal histories only)."""
+        self.core.freeze(frozen)
 
     def step(self, sensors_v, reference_v=None):
         require(reference_v is not None, f"{self.name} needs the exciter drive x0 as its reference")
@@ -233,11 +245,28 @@ class FxLMS(Controller):
         """The current control filters (B, 4 actuators, taps): u_a(n) = sum_k f[a, k] x0(n - k)."""
         return np.transpose(self.core.filters()[:, :, 0, :], (0, 2, 1))
 
+    def effective_filters(self, row: int = 0) -> np.ndarray:
+        """The whole frozen controller of batch row ``row`` as FIR filters W (4 actuators, 1, L) on x0:
+        u_a(n) = sum_k W[a, 0, k] x0(n - k), the pre-filter T (option ``precondition``) folded in
+        (L = taps + NT - 1 then). The drives are the loop's to clip."""
+        f = self.frozen_filters()[row][:, None, :]          # (4 c, 1, taps)
+        return fold_prefilter(f, self.core.pre)
+
     def frozen_state_space(self, row: int = 0):
         """(A, B, C, D) of the frozen controller of batch row ``row``: input [y(n-1) (4), x0(n)] (5),
-        output u(n) (4); state q(n) = [x0(n-1), ..., x0(n-taps+1)] (a shift register)."""
-        f = self.frozen_filters()[row]                      # (4, L)
-        return fir_reference_state_space(f)
+        output u(n) (4); state q(n) = [x0(n-1), ..., x0(n-L+1)] (a shift register)."""
+        return fir_reference_state_space(self.effective_filters(row)[:, 0, :])
+
+
+def fold_prefilter(f: np.ndarray, pre: np.ndarray | None) -> np.ndarray:
+    """Filters f (4 c, n_src, L) followed by the fixed pre-filter T (4 a, 4 c, NT) as one bank
+    (4 a, n_src, L + NT - 1): W[a, i] = sum_c T[a, c] * f[c, i] (convolution); f itself if T is None."""
+    if pre is None:
+        return np.ascontiguousarray(f)
+    from scipy.signal import fftconvolve
+
+    out = fftconvolve(pre[:, :, None, :], f[None, :, :, :], axes=3)   # (4a, 4c, n_src, L + NT - 1)
+    return np.ascontiguousarray(out.sum(axis=1))
 
 
 def fir_reference_state_space(f: np.ndarray):

@@ -18,7 +18,7 @@ from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller, Desig
 from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
 from agents.linear_models import History
 
-FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.005, taps=16, leakage=1e-6, reference="all")
+FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.01, taps=16, leakage=0.0, reference="all")
 REFERENCES = ("all", "sum", "d1", "d2", "d3", "d4")
 
 
@@ -26,7 +26,8 @@ class FeedbackFxLMS(Controller):
     """Feedback (IMC) multichannel NFxLMS on the estimated disturbance of all four sensors.
 
     Given: ``ctx.model``'s secondary paths only (or ``secondary_path`` (4, 4, N)). Options as
-    ``fxlms`` with defaults ``mu`` 0.005, ``taps`` 16 (per reference channel), ``leakage`` 1e-6,
+    ``fxlms`` with defaults ``mu`` 0.01, ``taps`` 16 (per reference channel), ``leakage`` 0,
+    ``reference`` ("all": the four d^ channels; "sum": their mean; "d1".."d4": one of them),
     ``normalised`` True, ``eps`` 1e-6 V^2, ``coef_limit`` 1e3, ``error_limit_v`` 20 V.
     ``info()``: {"diverged", "diverged_rows", "adapting", "max_abs_coef"}."""
 
@@ -55,7 +56,8 @@ class FeedbackFxLMS(Controller):
         self.u_hist = History(batch_size, self.n_sec, (N_ACTUATORS,))
 
     def freeze(self, frozen: bool = True) -> None:
-        self.core.adapting = not frozen
+        """Stop (or resume) adapting; frozen filters survive ``reset`` (see ``FxLMSCore.freeze``)."""
+        self.core.freeze(frozen)
 
     def disturbance_estimate(self, sensors_v: np.ndarray) -> np.ndarray:
         """d^(n-1) = y(n-1) - S^ u up to n-1, (B, 4) V."""
@@ -82,12 +84,23 @@ class FeedbackFxLMS(Controller):
         u_a(n) = sum_i sum_k f[a, i, k] d^_i(n-1-k)."""
         return np.transpose(self.core.filters(), (0, 3, 2, 1))
 
+    def effective_imc(self, row: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The frozen controller of batch row ``row`` in IMC form: (W (4 actuators, 4 sensors, L),
+        G (4 sensors, 4 actuators, N)) with
+            r(n-1) = y(n-1) - sum_m G[:, :, m] u(n-1-m)   (u: the applied, clipped drives),
+            u_a(n) = sum_j sum_k W[a, j, k] r_j(n-1-k).
+        The reference mix (option ``reference``) and the pre-filter (``precondition``) are folded into W."""
+        from agents.fxlms import fold_prefilter
+
+        f = self.frozen_filters()[row]                                   # (4c, n_ref, L)
+        f = np.einsum("cik,ji->cjk", f, self._ref_mix)                   # on the four d^ channels
+        return fold_prefilter(f, self.core.pre), self.core.s_hat.copy()
+
     def frozen_state_space(self, row: int = 0):
         """(A, B, C, D) of the frozen controller of batch row ``row`` (the drives assumed unclipped):
         input y(n-1) (4), output u(n) (4). State q(n) = [u(n-1), ..., u(n-N) (4N), d^(n-2), ...,
         d^(n-taps) (4(taps-1))]."""
-        f = self.frozen_filters()[row]                         # (4a, 4i, L)
-        s = self.core.s_hat                                   # (4j, 4a, N)
+        f, s = self.effective_imc(row)                         # (4a, 4i, L), (4j, 4a, N)
         n_sec, taps = self.n_sec, f.shape[2]
         nu, nd = N_ACTUATORS * n_sec, N_SENSORS * (taps - 1)
         # d^(n-1) = y - Su q_u,  Su[j, (m, a)] = s[j, a, m]

@@ -322,6 +322,46 @@ class LQG(_LQBase):
         out["spectral_radius_estimator"] = self.spectral_radius_estimator
         return out
 
+    def observer_form(self, tol: float = 1e-6):
+        """The compensator exactly as ``step`` computes it, applied (clipped) drives included, in a
+        small form that exploits the FIR realisation: the estimate of the drive-history states is the
+        drive history itself (the Kalman gain on those states is zero up to round-off: no noise
+        enters them), so only the exciter-history and resonator states (nx = N - 1 + q) are filtered.
+
+        Returns (A (nx, nx), B (nx, 4), C (4, nx), D (4, 4), F (8, 4, N), Bf (nx, 8), Df (4, 8)):
+            f(n) = sum_k F[:, :, k] s(n-1-k),   s = the applied drives (clip(u, +-2 V)),
+            x(n+1) = A x(n) + B y(n-1) + Bf f(n),   u(n) = C x(n) + D y(n-1) + Df f(n),   x(0) = 0.
+        f = [the model's prediction of the drives' contribution to y(n-1) (4); the LQ gain on the
+        drive history (4)]; x(n) = the estimate of the exciter states after sample n-1. ``tol``:
+        the largest Kalman gain on the drive-history states accepted, relative to the largest gain."""
+        a = self.a.toarray()
+        nz, n = a.shape[0], self.n_plant
+        n_in = 1 + N_ACTUATORS
+        taps = n // n_in + 1                                         # N, the FIR length
+        idx = np.arange(nz)
+        u_idx = idx[:n][idx[:n] % n_in != 0]                         # drive-history states
+        e_idx = np.setdiff1d(idx, u_idx)                             # exciter history + resonators
+        worst = float(np.abs(self.l[u_idx]).max()) if u_idx.size else 0.0
+        require(worst <= tol * float(np.abs(self.l).max()),
+                f"lqg: Kalman gain on the drive-history states is {worst:.3g}; the observer form needs ~0")
+        require(np.abs(a[np.ix_(e_idx, u_idx)]).max(initial=0.0) == 0 and np.abs(self.b[e_idx]).max() == 0,
+                "lqg: the exciter states depend on the drives; not an FIR realisation")
+        ae, ce, le, ke = a[np.ix_(e_idx, e_idx)], self.c[:, e_idx], self.l[e_idx], self.k[:, e_idx]
+        # g(n) = C_U z_U(n-1) + D s(n-1): z_U(n-1) holds s(n-1-k) at (k-1)*5 + 1 + a, k = 1..N-1
+        f = np.zeros((2 * N_SENSORS, N_ACTUATORS, taps))
+        f[:N_SENSORS, :, 0] = self.d
+        for k in range(1, taps):
+            cols = (k - 1) * n_in + 1 + np.arange(N_ACTUATORS)
+            f[:N_SENSORS, :, k] = self.c[:, cols]
+            # K_U z_U(n): z_U(n) holds s(n-k) = s(n-1-(k-1)) at the same columns
+            f[N_SENSORS:, :, k - 1] = self.k[:, cols]
+        am = ae - le @ ce
+        bf = np.hstack([-le, np.zeros((len(e_idx), N_ACTUATORS))])
+        c = -ke @ am
+        d = -ke @ le
+        df = np.hstack([ke @ le, -np.eye(N_ACTUATORS)])
+        return am, le.copy(), c, d, f, bf, df
+
     def frozen_state_space(self):
         """(A, B, C, D) of the compensator: input y(n-1) (4), output u(n) (4), state q(n) = z^(n-1)
         (drives assumed unclipped): q(n+1) = F q + L y, u = -K F q - K L y, F = A - BK - LC + LDK."""

@@ -60,8 +60,7 @@ def make_agent(cfg: PPOConfig) -> dict:
     from agents.sac import make_policy
 
     spec = Bounded(low=-2.0, high=2.0, shape=(4,))
-    policy, mean, head = make_policy(cfg, spec)
-    policy.return_log_prob = True
+    policy, mean, head = make_policy(cfg, spec, return_log_prob=True)
     value = TensorDictModule(C.ValueMLP(cfg.hidden, cfg.obs_scale), in_keys=["observation"], out_keys=["state_value"])
     adv = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=value, average_gae=False)
     loss = ClipPPOLoss(policy, value, clip_epsilon=cfg.clip_epsilon, entropy_bonus=False,

@@ -103,6 +103,11 @@ class OffPolicyConfig(CommonConfig):
     """Gradient steps per batched env step (num_envs transitions)."""
     tau: float = 0.005
     """Target-network soft-update rate (SoftUpdate)."""
+    critic_warmup_updates: int = 1000
+    """Critic-only gradient steps before the actor starts to move (a random critic's action gradient
+    drives the feedback gain up and the loop unstable through the model's large out-of-band gain)."""
+    loss_function: str = "smooth_l1"
+    """Critic regression loss (smooth_l1 keeps the rare unstable transitions from dominating)."""
     lr_actor: float = 1e-4
     """Actor learning rate (Adam)."""
     lr_critic: float = 1e-3
@@ -488,7 +493,7 @@ def provenance(agent: str, cfg, wall_s: float, plant_steps: int, command: str | 
 
     return {"agent": agent, "command": command or " ".join(["avcbench"] + sys.argv[1:]), "seed": int(cfg.seed),
             "plant": cfg.plant, "scenario": cfg.scenario, "wall_time_s": round(float(wall_s), 1),
-            "plant_steps": int(plant_steps), "torch": torch.__version__, "python": platform.python_version(),
+            "plant_steps": int(plant_steps), "torch": str(torch.__version__), "python": platform.python_version(),
             "threads": int(cfg.threads), "config": dataclasses.asdict(cfg), **more}
 
 

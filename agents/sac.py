@@ -60,7 +60,7 @@ class GaussianHead(nn.Module):
         return loc, scale
 
 
-def make_policy(cfg, spec):
+def make_policy(cfg, spec, return_log_prob: bool = False):
     """The ProbabilisticActor (TanhNormal on +-2 V) around an ActorMLP body; returns (policy, ActorMLP)."""
     from torchrl.modules import ProbabilisticActor, TanhNormal
 
@@ -68,7 +68,7 @@ def make_policy(cfg, spec):
     head = GaussianHead(mean, cfg.init_std)
     policy = ProbabilisticActor(TensorDictModule(head, in_keys=["observation"], out_keys=["loc", "scale"]),
                                 in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
-                                distribution_kwargs={"low": -2.0, "high": 2.0}, return_log_prob=False)
+                                distribution_kwargs={"low": -2.0, "high": 2.0}, return_log_prob=return_log_prob)
     return policy, mean, head
 
 
@@ -80,7 +80,7 @@ def make_agent(cfg: SACConfig) -> dict:
     policy, mean, head = make_policy(cfg, spec)
     critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
     critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
-    loss = SACLoss(policy, critic_m, num_qvalue_nets=2, loss_function="l2", alpha_init=cfg.alpha_init,
+    loss = SACLoss(policy, critic_m, num_qvalue_nets=2, loss_function=cfg.loss_function, alpha_init=cfg.alpha_init,
                    action_spec=spec, target_entropy=cfg.target_entropy)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     updater = SoftUpdate(loss, tau=cfg.tau)

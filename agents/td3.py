@@ -47,7 +47,7 @@ def make_agent(cfg: TD3Config) -> dict:
     critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
     spec = Bounded(low=-2.0, high=2.0, shape=(4,))
     loss = TD3Loss(actor_m, critic_m, action_spec=spec, num_qvalue_nets=2, policy_noise=cfg.policy_noise_v,
-                   noise_clip=cfg.noise_clip_v, loss_function="l2", delay_actor=True, delay_qvalue=True)
+                   noise_clip=cfg.noise_clip_v, loss_function=cfg.loss_function, delay_actor=True, delay_qvalue=True)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     updater = SoftUpdate(loss, tau=cfg.tau)
     opt_actor = torch.optim.Adam(C.actor_trainables(loss.actor_network_params, cfg), lr=cfg.lr_actor)
@@ -75,7 +75,7 @@ def train(cfg: TD3Config, out, resume: bool = False, progress: bool = True, log=
         td["loss_qvalue"].backward(retain_graph=False)
         torch.nn.utils.clip_grad_norm_(loss.qvalue_network_params.flatten_keys().values(), cfg.grad_clip)
         a["opt_critic"].step()
-        if n_upd[0] % cfg.policy_delay == 0:
+        if n_upd[0] % cfg.policy_delay == 0 and n_upd[0] > cfg.critic_warmup_updates:
             td_a = loss.actor_loss(batch)[0] if hasattr(loss, "actor_loss") else loss(batch)["loss_actor"]
             a["opt_actor"].zero_grad()
             td_a.backward()

@@ -8,7 +8,7 @@ Output folder (``--out``, default ``runs/bench/SUITE``)::
     results.json                    the aggregate: every cell record of this suite, in suite order
 
 A record: ``{"key", "status": "ok" | "failed" | "unavailable", "cell": {...}, "result": <the
-contract's evaluate JSON, ok only>, "error": str, "wall_s": float, "code_version": str}``.
+contract's evaluate JSON, ok only>, "error": str, "wall_s": float, "cpu_s": float, "code_version": str}``.
 
 The cache key is the SHA-256 of the cell (controller spec, training seed, plant, scenario, seed,
 evaluation settings) and the *code version*: a hash of the package sources that evaluation runs
@@ -170,7 +170,7 @@ def run_cell(job: dict) -> dict:
     from bench.evaluate import evaluate
 
     c = job["cell"]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     record = {"key": job["key"], "cell": c, "code_version": job["code_version"]}
     try:
         name = job.get("checkpoint") or c["controller"]["name"]
@@ -198,6 +198,7 @@ def run_cell(job: dict) -> dict:
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc(limit=8)
     record["wall_s"] = round(time.perf_counter() - t0, 3)
+    record["cpu_s"] = round(time.process_time() - cpu0, 3)   # this worker's CPU time: a load-free cost
     return record
 
 

@@ -5,6 +5,9 @@ FIR filters (FxLMS, feed-forward or in the IMC feedback form). Arithmetic is dou
 State space (``export_state_space``), inputs v(n) = the kernel inputs (4 sensors y(n-1) [, x0(n)]):
     u(n) = C x(n) + D v(n);   x(n+1) = A x(n) + B v(n);   drives = clip(u(n), +-2 V);   x(0) = 0.
 One product per step: [x(n+1); u(n)] = M [x(n); v(n)] with M = [[A, B], [C, D]] stored transposed.
+With a drive history (``drive_history=(F, Bf, Df)``, the observer form of ``lqg``), the kernel also keeps
+the applied (clipped) drives s(n-1-k), k < Lh, and adds f(n) = sum_k F[:, :, k] s(n-1-k) (nf values):
+    x(n+1) = A x + B v + Bf f,   u(n) = C x + D v + Df f,   i.e. M = [[A, B, Bf], [C, D, Df]].
 
 FIR bank (``export_fir_bank``), filters W (4, n_src, L) applied to a source signal s(n):
     u_o(n) = sum_i sum_k W[o, i, k] s_i(n - k),   drives = clip(u, +-2 V),   s(<0) = 0.
@@ -112,9 +115,13 @@ int STEP(@p@_state *s, const float inputs[@P@_N_INPUTS], float drives_v[@P@_N_AC
 }
 """
 
+SS_HISTORY = r"""    dense(@p@_f, s->uhist + s->upos * @P@_N_ACTUATORS, s->z + @P@_NX + @P@_N_INPUTS, @P@_GTAPS * @P@_N_ACTUATORS,
+          @P@_NF); /* f(n) from the applied drives s(n-1-k) */
+"""
+
 SS_BODY = r"""    for (j = 0; j < @P@_NX; ++j) s->z[j] = s->x[j];
     for (j = 0; j < @P@_N_INPUTS; ++j) s->z[@P@_NX + j] = (double)inputs[j];
-    dense(@p@_m, s->z, s->w, @P@_NX + @P@_N_INPUTS, @P@_NX + @P@_N_ACTUATORS); /* [x(n+1); u(n)] */
+@HISTORY@    dense(@p@_m, s->z, s->w, @P@_NX + @P@_N_INPUTS + @P@_NF, @P@_NX + @P@_N_ACTUATORS); /* [x(n+1); u(n)] */
     for (j = 0; j < @P@_NX; ++j) s->x[j] = s->w[j];
     for (j = 0; j < @P@_N_ACTUATORS; ++j) s->u[j] = s->w[@P@_NX + j];"""
 
@@ -210,12 +217,14 @@ def _write(p: str, out_dir, *, kind: str, description: str, model_hash: str, use
 
 
 def export_state_space(A, B, C, D, out_dir: str | Path, name: str, test_inputs, test_outputs, *,
-                       prefix: str = "avc", provenance: str = "") -> dict[str, Any]:
+                       prefix: str = "avc", provenance: str = "", drive_history=None) -> dict[str, Any]:
     """Export u(n) = C x(n) + D v(n), x(n+1) = A x(n) + B v(n) (x(0) = 0) as C sources in ``out_dir``.
 
     A (nx, nx), B (nx, n_in), C (4, nx), D (4, n_in); n_in = 4 (sensors y(n-1) in V) or 5 (then
-    x0(n) in V last). test_inputs (T, n_in) float32-representable V and test_outputs (T, 4) V: the
-    Python controller's drives on that sequence (clipped to +-2 V here). Returns the manifest."""
+    x0(n) in V last). drive_history: optional (F (nf, 4, Lh), Bf (nx, nf), Df (4, nf)) adding
+    f(n) = sum_k F[:, :, k] s(n-1-k) of the applied drives s (see the module docstring).
+    test_inputs (T, n_in) float32-representable V and test_outputs (T, 4) V: the Python controller's
+    drives on that sequence (clipped to +-2 V here). Returns the manifest."""
     p = cgen.check_prefix(prefix)
     A, B, C, D = (np.atleast_2d(np.asarray(m, dtype=np.float64)) for m in (A, B, C, D))
     nx = A.shape[0]
@@ -227,20 +236,42 @@ def export_state_space(A, B, C, D, out_dir: str | Path, name: str, test_inputs, 
         raise BadInput(f"{name}: {n_in} inputs; the kernel takes 4 sensors, optionally then x0")
     if nx > 0 and np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
         raise BadInput(f"{name}: A has an eigenvalue on or outside the unit circle; refusing an unstable controller")
+    nf, lh = 0, 0
+    arrays = [A, B, C, D]
+    if drive_history is not None:
+        F, Bf, Df = (np.asarray(m, dtype=np.float64) for m in drive_history)
+        if F.ndim != 3 or F.shape[1] != 4 or F.shape[2] < 1 or Bf.shape != (nx, F.shape[0]) or Df.shape != (4, F.shape[0]):
+            raise BadInput(f"{name}: drive history shapes F{F.shape} Bf{Bf.shape} Df{Df.shape} do not fit "
+                           f"(need F (nf, 4, Lh), Bf ({nx}, nf), Df (4, nf))")
+        nf, lh = F.shape[0], F.shape[2]
+        arrays += [F, Bf, Df]
     inputs, outputs = _check_vectors(test_inputs, test_outputs, n_in)
-    M = np.block([[A, B], [C, D]])  # (nx + 4, nx + n_in)
+    M = np.block([[A, B], [C, D]]) if not nf else np.block([[A, B, Bf], [C, D, Df]])  # (nx + 4, nx + n_in + nf)
     P = p.upper()
+    macros = [f"#define {P}_NX {nx} /* controller states */", f"#define {P}_NF {nf} /* drive-history features */"]
+    fields = [f"    double x[{max(nx, 1)}]; /* controller state x(n) */",
+              f"    double z[{nx + n_in + nf}], w[{nx + 4}]; /* scratch: [x; v; f] and [x(n+1); u] */",
+              "    double u[4]; /* last drives, volts */"]
+    weights = {"m": (M.T.copy(), f"[[A, B, Bf], [C, D, Df]]^T [{nx + n_in + nf}][{nx + 4}]")}
+    naive = {"m": (M, f"[[A, B, Bf], [C, D, Df]] [{nx + 4}][{nx + n_in + nf}]")}
+    after, history = "", ""
+    if nf:
+        macros.append(f"#define {P}_GTAPS {lh} /* applied-drive history length */")
+        fields += [f"    double uhist[{2 * lh * 4}]; /* applied drives s(n-1-k), each at upos and upos + GTAPS */",
+                   "    int upos;"]
+        Ff = F.transpose(0, 2, 1).reshape(nf, lh * 4)  # Ff[i, k*4 + a] = F[i, a, k]
+        weights["f"] = (Ff.T.copy(), f"drive-history filters, [taps*4][{nf}]")
+        naive["f"] = (Ff, f"drive-history filters, [{nf}][taps*4]")
+        after, history = IMC_AFTER, SS_HISTORY
     return _write(
-        p, out_dir, kind="state_space", description=f"{name}: discrete state space, {nx} states, {n_in} inputs",
-        model_hash=_hash(A, B, C, D, extra=name), uses_reference=n_in == 5,
-        macros=[f"#define {P}_NX {nx} /* controller states */"],
-        fields=[f"    double x[{max(nx, 1)}]; /* controller state x(n) */",
-                f"    double z[{nx + n_in}], w[{nx + 4}]; /* scratch: [x; v] and [x(n+1); u] */",
-                "    double u[4]; /* last drives, volts */"],
-        body=SS_BODY, after="", weights={"m": (M.T.copy(), f"[[A, B], [C, D]]^T [{nx + n_in}][{nx + 4}]")},
-        naive={"m": (M, f"[[A, B], [C, D]] [{nx + 4}][{nx + n_in}]")}, inputs=inputs, outputs=outputs,
+        p, out_dir, kind="state_space",
+        description=f"{name}: discrete state space, {nx} states, {n_in} inputs"
+                    + (f", {nf} drive-history features over {lh} samples" if nf else ""),
+        model_hash=_hash(*arrays, extra=name), uses_reference=n_in == 5, macros=macros, fields=fields,
+        body=SS_BODY.replace("@HISTORY@", history), after=after, weights=weights, naive=naive,
+        inputs=inputs, outputs=outputs,
         provenance=provenance or f"{inputs.shape[0]} steps of the Python reference of {name}",
-        extra={"states": nx, "inputs": n_in})
+        extra={"states": nx, "inputs": n_in, "drive_history_features": nf, "drive_history_taps": lh})
 
 
 def export_fir_bank(W, out_dir: str | Path, name: str, test_inputs, test_outputs, *, source: str = "reference",

@@ -85,3 +85,42 @@ def record_closed_loop(controller: Controller, steps: int = 10_000, seed: int = 
     if not (np.all(np.isfinite(inputs)) and np.all(np.isfinite(drives))):
         raise RuntimeError("closed-loop recording produced non-finite values")
     return inputs, drives
+
+
+def run_on_plant(controller: Controller, plant, x0: np.ndarray, record: bool = False):
+    """Run ``controller`` (batch 1, reset first) in the loop with ``plant`` (a ``plants.base.Plant`` of
+    batch 1, reset first) for the exciter drive ``x0`` (T,) V, the loop of ``agents.base``:
+    u(n) = controller(y(n-1), x0(n)), clipped to +-2 V, y(n) = plant([x0(n), u(n)]).
+
+    record=False: an adaptation run (nothing returned). record=True: sensor and reference samples
+    are rounded to float32 before the controller sees them (the C kernel takes float32, so it is
+    given exactly the same numbers) and (inputs (T, 4 or 5) float32: y(n-1) [, x0(n)] V, drives
+    (T, 4) float32: the clipped answers, V) is returned."""
+    x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
+    if record:
+        x0 = x0.astype(np.float32).astype(np.float64)
+    steps = x0.shape[0]
+    uses_ref = bool(getattr(controller, "uses_reference", False))
+    inputs = np.zeros((steps, N_SENSORS + (1 if uses_ref else 0)), dtype=np.float32) if record else None
+    drives = np.zeros((steps, N_ACTUATORS), dtype=np.float32) if record else None
+    plant.reset()
+    controller.reset(1)
+    y_prev = np.zeros((1, N_SENSORS))
+    full = np.zeros((1, 1 + N_ACTUATORS))
+    for k in range(steps):
+        if record:
+            y_prev = y_prev.astype(np.float32).astype(np.float64)
+        u = np.asarray(controller.step(y_prev, x0[k:k + 1] if uses_ref else None), dtype=np.float64).reshape(1, -1)
+        u = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        if record:
+            inputs[k, :N_SENSORS] = y_prev[0]
+            if uses_ref:
+                inputs[k, N_SENSORS] = x0[k]
+            drives[k] = u[0]
+        full[0, 0] = x0[k]
+        full[0, 1:] = u[0]
+        y_prev = np.asarray(plant.step(full), dtype=np.float64)
+        if not np.all(np.isfinite(y_prev)):
+            raise RuntimeError(f"closed loop of {getattr(controller, 'name', 'controller')} went non-finite at step {k}")
+    plant.reset()
+    return (inputs, drives) if record else None

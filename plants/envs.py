@@ -9,7 +9,8 @@ One env step applies one sample at 1 kHz to B plants at once:
 - the plant answers y(n) (B, 4) V; ``reward`` (B, 1) = -(y1(n)^2 + y2(n)^2 + y3(n)^2 + y4(n)^2) V^2;
 - ``observation`` (B, 200): the last 50 sensor samples, newest first, time-major, as
   ``agents.mlp`` expects: ``obs[4*k + j]`` = sensor j+1 at lag k (after the step, lag 0 is y(n));
-  zeros at reset.
+  at reset it holds the sensors' last 50 samples under the exciter alone (FIR plants: the episode
+  starts in the exciter's steady state, actuators off; other plants start from rest, zeros).
 - Episodes end by truncation after ``max_steps`` steps (default 1e5, the paper's episode); the done
   spec declares ``done``, ``terminated`` (always False: the plant never terminates) and ``truncated``.
   Partial resets arrive as the boolean ``"_reset"`` entry (B, 1).
@@ -72,14 +73,15 @@ class _Exciter:
         self.rng = np.random.default_rng(0)
         self._all = np.arange(batch)
 
-    def reset(self, mask: np.ndarray, rng: np.random.Generator) -> None:
+    def reset(self, mask: np.ndarray, rng: np.random.Generator, n_past: int = 0) -> np.ndarray:
+        """Redraw the rows in ``mask``; returns their ``n_past`` samples before the episode start
+        (R, n_past) V, oldest first (the exciter was already running when the episode starts)."""
         from scipy.signal import sosfilt
 
         rows = np.flatnonzero(mask)
         if rows.size == 0:
-            return
+            return np.zeros((0, n_past))
         self.rng = rng
-        self.t[rows] = 0
         scen = self.scen
         n_fixed = len(scen.tones_hz) if scen.kind == "tones" else 0
         if n_fixed:
@@ -96,10 +98,13 @@ class _Exciter:
             zi0 = np.zeros((self.sos.shape[0], rows.size, 2))
             _, zi = sosfilt(self.sos, rng.standard_normal((rows.size, burn)), axis=-1, zi=zi0)
             self.zi[:, rows] = zi
+        past = self._gen(rows, np.full(rows.size, -n_past, dtype=np.int64), n_past) if n_past else np.zeros((rows.size, 0))
+        self.t[rows] = 0
         # the buffered future samples of the reset rows are stale: regenerate just those rows
         n_left = _CHUNK - self.pos
         if n_left > 0:
             self.buf[rows, self.pos:] = self._gen(rows, self.t[rows], n_left)
+        return past
 
     def _gen(self, rows: np.ndarray, t_start: np.ndarray, n: int) -> np.ndarray:
         """The next ``n`` samples of ``rows`` (starting at per-row sample ``t_start``); advances the
@@ -226,6 +231,29 @@ class VibrationEnv(EnvBase):
             w = torch.as_tensor(perturb_weights(self._nominal, tier, int(s)))
             self._wT[r] = w.permute(2, 1, 0).reshape(self._taps * 5, 4).t().to(self._dtype)
 
+    def _preroll(self, rows: np.ndarray, x0_past: np.ndarray) -> None:
+        """FIR rows start in the steady state of the running exciter (actuators off so far): the drive
+        history holds the exciter's last N samples and the observation the sensors' last 50 samples.
+        ``x0_past``: (R, N + 50) V, oldest first. (A start from rest would put a step into the model,
+        whose out-of-band gain of up to ~80 V/V turns it into a 0.5 V transient.)"""
+        from numpy.lib.stride_tricks import sliding_window_view
+
+        n, h = self._taps, HISTORY
+        w = self._wT.numpy() if self._shared else self._wT[torch.as_tensor(rows)].numpy()
+        w0 = w[..., 0::5].astype(np.float64)  # (4, N) or (R, 4, N): exciter taps
+        if w0.ndim == 2:
+            w0 = np.broadcast_to(w0, (rows.size, *w0.shape))
+        sw = sliding_window_view(x0_past, n, axis=1)[:, 1:]  # (R, H, N): windows ending at the last H samples
+        y = np.einsum("rsi,roi->rso", sw, w0[:, :, ::-1])  # (R, H, 4), oldest first
+        ridx = torch.as_tensor(rows)
+        self._s.obs[ridx] = torch.from_numpy(np.ascontiguousarray(y[:, ::-1].reshape(rows.size, h * 4))).to(self._dtype)
+        hist = torch.zeros(rows.size, 2 * n * 5, dtype=self._dtype)
+        idx = (self._s.pos + np.arange(n)) % n  # ring slot of lag k
+        lag_x0 = torch.from_numpy(np.ascontiguousarray(x0_past[:, ::-1][:, :n])).to(self._dtype)  # lag 0..N-1
+        hist[:, torch.as_tensor(idx * 5)] = lag_x0
+        hist[:, torch.as_tensor((idx + n) * 5)] = lag_x0
+        self._hist[ridx] = hist
+
     def _plant_step(self, drive: torch.Tensor) -> torch.Tensor:
         """drive (B, 5) V -> sensors (B, 4) V (the env dtype)."""
         if self._torch_fir:
@@ -249,15 +277,16 @@ class VibrationEnv(EnvBase):
         mask = np.ones(self._b, bool) if mask_t is None else mask_t.numpy().astype(bool)
         rows = np.flatnonzero(mask)
         if rows.size:
+            ridx = torch.as_tensor(rows)
+            self._s.steps[ridx] = 0
             if self._torch_fir:
-                self._hist[torch.as_tensor(rows)] = 0
                 if self._redraw_members:
                     self._redraw(rows)
+                self._preroll(rows, self._exc.reset(mask, self._rng, self._taps + HISTORY))
             else:
                 self.plant.reset(mask)
-            self._exc.reset(mask, self._rng)
-            self._s.obs[torch.as_tensor(rows)] = 0
-            self._s.steps[torch.as_tensor(rows)] = 0
+                self._exc.reset(mask, self._rng)
+                self._s.obs[ridx] = 0
         false = torch.zeros(self._b, 1, dtype=torch.bool)
         return TensorDict({"observation": self._s.obs.clone(), "step_count": self._s.steps.unsqueeze(-1).clone(),
                            "done": false, "terminated": false.clone(), "truncated": false.clone()},

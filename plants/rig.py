@@ -183,6 +183,8 @@ class RigPlant(Plant):
         self._n = m.a_d.shape[0]
         self._z = np.zeros((batch_size, self._n + 9), dtype=self.dtype)  # [x | applied | f_nl]
         self._pending = np.zeros((batch_size, params.latency_samples, 5), dtype=self.dtype)
+        # row-block size: z (rows, 28) @ g (28, 19) stays at or below OpenBLAS's one-thread size
+        self._chunk_rows = max(1, (4 * 65536) // (self._z.shape[1] * self._n))
         self.manual_seed(seed)
 
     def manual_seed(self, seed: int) -> None:
@@ -211,13 +213,28 @@ class RigPlant(Plant):
             self._pending[mask] = 0
 
     def step(self, drive_v: np.ndarray) -> np.ndarray:
-        n, p, z = self._n, self.params, self._z
-        drive_v = np.asarray(drive_v, dtype=self.dtype).reshape(self.batch_size, 5)
+        b = self.batch_size
+        noise = self._next_noise() if self.params.sensor_noise_v > 0 else None
+        if b > self._chunk_rows:  # row blocks keep each product on OpenBLAS's one-thread path
+            drive_v = np.asarray(drive_v, dtype=self.dtype).reshape(b, 5)
+            c = self._chunk_rows
+            return np.concatenate([self._step_rows(slice(r, r + c), drive_v[r:r + c],
+                                                   None if noise is None else noise[r:r + c])
+                                   for r in range(0, b, c)])
+        return self._step_rows(slice(None), drive_v, noise)
+
+    def _step_rows(self, rows: slice, drive_v: np.ndarray, noise) -> np.ndarray:
+        """One sample for batch rows ``rows`` (a slice); the same arithmetic, operation by operation,
+        whatever the slice (the golden trajectory pins it)."""
+        n, p = self._n, self.params
+        z = self._z[rows]
+        pending = self._pending[rows]
+        drive_v = np.asarray(drive_v, dtype=self.dtype).reshape(z.shape[0], 5)
         if p.latency_samples:
-            z[:, n:n + 5] = self._pending[:, 0]
+            z[:, n:n + 5] = pending[:, 0]
             if p.latency_samples > 1:
-                self._pending[:, :-1] = self._pending[:, 1:]
-            self._pending[:, -1] = drive_v
+                pending[:, :-1] = pending[:, 1:]
+            pending[:, -1] = drive_v
         else:
             z[:, n:n + 5] = drive_v
         w = z[:, :n] @ self._dispt
@@ -225,8 +242,11 @@ class RigPlant(Plant):
         z[:, :n] = z @ self._g
         w = z[:, :n] @ self._dispt
         y = z[:, :n] @ self._ct + (-self._kbeta * w * w * w) @ self._dnl
-        if p.sensor_noise_v > 0:
-            y += self._next_noise()
-        if p.quantise:
-            y = np.clip(np.round(y / self._lsb) * self._lsb, -p.adc_range_v, p.adc_range_v - self._lsb)
+        if noise is not None:
+            y += noise
+        if p.quantise:  # = np.clip(np.round(y / lsb) * lsb, -range, range - lsb), without the wrappers
+            y = np.rint(y / self._lsb)
+            y *= self._lsb
+            np.minimum(y, p.adc_range_v - self._lsb, out=y)
+            np.maximum(y, -p.adc_range_v, out=y)
         return y

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-import time
+from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -166,9 +166,20 @@ def test_cli_json_report_and_bad_input(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_five_in_four_out_30_s_at_1_khz_in_under_20_s():
+def test_five_in_four_out_30_s_at_1_khz_in_under_20_s(tmp_path):
+    """Timed as the CLI in a fresh process (one BLAS thread, as the command sets): its CPU seconds,
+    which on an otherwise idle 2-core machine are its wall time, and immune to other jobs on a runner."""
+    import resource
+    import subprocess
+    import sys
+
     m, _ = make_record("tone", n_in=5, n_out=4, seed=9, seconds=30.0)
-    t0 = time.perf_counter()
-    doc = diagnose(m, taps=50)
-    elapsed = time.perf_counter() - t0
-    assert doc["effects"] and elapsed < 20.0, elapsed
+    data = tmp_path / "rec.npz"
+    save_measurement(data, {n: m.inputs[:, i] for i, n in enumerate(m.input_names)},
+                     {n: m.outputs[:, i] for i, n in enumerate(m.output_names)}, m.fs_hz)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "diagnose", str(data), "--json"],
+                         capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parents[1])
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    assert json.loads(out.stdout)["effects"] and cpu_s < 20.0, cpu_s

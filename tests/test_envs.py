@@ -28,15 +28,22 @@ def test_check_env_specs_passes_for_every_plant_kind(plant):
     assert env.observation_spec["observation"].shape[-1] == OBS_DIM == 200
 
 
-def test_fir_env_step_equals_the_numpy_plant_and_reward_is_minus_sum_of_squares():
+def test_fir_env_equals_the_numpy_plant_from_a_steady_state_start():
+    """The episode starts with the exciter already running (past N+50 samples), actuators off; then
+    each step equals the numpy FIR plant, and reward = -(sum of squared sensors)."""
     from plants.fir import load_fir_plant
 
     env = make_env("fir", batch_size=2, scenario="sim1", seed=1, dtype=torch.float64)
-    seen = []
-    orig = env._exc.next
-    env._exc.next = lambda: seen.append(orig().copy()) or seen[-1]
-    plant = load_fir_plant(batch_size=2)
+    seen, past = [], []
+    orig_next, orig_reset = env._exc.next, env._exc.reset
+    env._exc.next = lambda: seen.append(orig_next().copy()) or seen[-1]
+    env._exc.reset = lambda *a, **k: past.append(orig_reset(*a, **k)) or past[-1]
     td = env.reset()
+    plant = load_fir_plant(batch_size=2)
+    drive = np.zeros((2, past[-1].shape[1], 5))
+    drive[:, :, 0] = past[-1]
+    y_past = plant.simulate(drive)  # continues the state like stepping would
+    np.testing.assert_allclose(td["observation"].numpy(), y_past[:, ::-1][:, :50].reshape(2, 200), atol=1e-10)
     g = torch.Generator().manual_seed(0)
     for _ in range(80):
         td["action"] = torch.randn(2, 4, generator=g, dtype=torch.float64) * 0.3
@@ -45,16 +52,19 @@ def test_fir_env_step_equals_the_numpy_plant_and_reward_is_minus_sum_of_squares(
         np.testing.assert_allclose(out["next", "observation"][:, :4].numpy(), y, atol=1e-10)
         np.testing.assert_allclose(out["next", "reward"].numpy()[:, 0], -(y**2).sum(1), atol=1e-10)
         td = out["next"].clone()
-        td["observation"] = out["next", "observation"]
 
 
 def test_observation_is_newest_first_time_major():
     env = make_env("fir", batch_size=1, scenario="sim1")
     o = _rollout(env, 3)
-    # lag-1 block of step 3 is the lag-0 block of step 2
-    assert torch.equal(o[2][0, 4:8], o[1][0, 0:4])
+    assert torch.equal(o[2][0, 4:8], o[1][0, 0:4])  # lag 1 of step 3 = lag 0 of step 2
     assert torch.equal(o[2][0, 8:12], o[0][0, 0:4])
-    assert torch.all(o[2][0, 12:] == 0)
+    assert torch.equal(o[2][0, 12:], o[1][0, 8:196])
+
+
+def test_ode_and_rig_episodes_start_from_rest():
+    for plant in ("ode", "rig"):
+        assert torch.all(make_env(plant, batch_size=2).reset()["observation"] == 0)
 
 
 def test_same_seed_same_rollout_other_seed_different():
@@ -75,7 +85,8 @@ def test_partial_reset_resets_only_the_flagged_rows():
     reset_td = td.clone()
     reset_td["_reset"] = torch.tensor([[False], [True], [False]])
     after = env.reset(reset_td)
-    assert torch.all(after["observation"][1] == 0) and int(after["step_count"][1]) == 0
+    assert int(after["step_count"][1]) == 0 and int(after["step_count"][0]) == 20
+    assert not torch.equal(after["observation"][1], before[1])
     assert torch.equal(after["observation"][0], before[0]) and torch.equal(after["observation"][2], before[2])
 
 

@@ -117,7 +117,8 @@ def resonance_candidate(fitter: Fitter, blocks: list[Block], i: int, taps: int, 
     df = rec.fs_hz / (4 * extra)
 
     def cost(fz):
-        fr, lz = fz
+        fr = float(np.clip(fz[0], df / 2, rec.fs_hz / 2 - df / 2))
+        lz = float(np.clip(fz[1], -4.0, 0.0))
         return fitter.sse(blocks, Block("resonator", inp=i, freq_hz=float(fr), damping=float(10 ** lz)))
 
     grid = [(f0 + d * df, lz) for d in (-0.5, 0.0, 0.5) for lz in np.linspace(-3.3, -0.7, 7)]
@@ -128,6 +129,7 @@ def resonance_candidate(fitter: Fitter, blocks: list[Block], i: int, taps: int, 
                                                                (best[0], best[1] + 0.15)]})
     fr, lz = (res.x if res.fun < cost(best) else best)
     fr = float(np.clip(fr, df / 2, rec.fs_hz / 2 - df / 2))
+    lz = float(np.clip(lz, -4.0, 0.0))
     b = Block("resonator", inp=i, freq_hz=fr, damping=float(10 ** lz))
     return Candidate("resonance", blocks + [b], {"frequency_hz": fr, "damping": float(10 ** lz)}, input=i,
                      related_tests=("coherence", "xcorr"))

@@ -1,0 +1,311 @@
+"""Throughput figures (``avcbench perf``): plants, environments, identification, evaluation, memory.
+
+Every rate is the median over ``repeats`` timed runs of about ``seconds`` each, wall clock
+(``time.perf_counter``); plant rates are *plant-steps* per second (batch size x calls per second).
+Beside each wall-clock rate of a single-threaded kernel the report gives its rate per CPU second
+(``time.process_time``): on a machine shared with other jobs the wall figure falls with the load,
+the CPU figure much less, and ``machine.loadavg_1min`` says how loaded the machine was.
+
+Keys (``--json``): the contract's ``plant_steps_per_s`` {"1","64","1024","8192"} (shared-weights
+``fir`` plant, float32) and ``env_steps_per_s`` {"1","64","1024"} (the TorchRL env
+``plants.envs.make_env("fir", B)``, one ``step_and_maybe_reset`` per step, TensorDict included; null
+with ``env_error`` when it cannot be built), and: ``plant_steps_per_cpu_s``,
+``plant_steps_per_s_float64``, ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
+``gym_env_steps_per_s`` (one ``avcbench/FIR-v0`` env), ``identify_ls_60s_s`` (least squares, all 20
+paths jointly, from one 60 s record) with its split, ``peak_memory_mb_b8192`` (tracemalloc peak while
+building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.evaluate("none", "fir",
+"sim1")`` in process: 35 s at 1 kHz, both runs) and ``evaluate_cli_wall_s`` (the whole command
+``avcbench evaluate none --plant fir --scenario sim1 --json`` in a new process, imports included).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+PLANT_BATCHES = (1, 64, 1024, 8192)
+ENV_BATCHES = (1, 64, 1024)
+RIG_BATCHES = (1, 64, 1024)
+PER_ROW_BATCHES = (64, 1024, 8192)
+
+
+def _rate(step, batch: int, seconds: float, repeats: int, block: int = 16) -> tuple[float, float]:
+    """Median (wall, CPU) plant-steps per second of ``step()`` called in blocks until ``seconds`` pass."""
+    for _ in range(block):  # warm caches and lazy set-up
+        step()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        n, t0, c0 = 0, time.perf_counter(), time.process_time()
+        while True:
+            for _ in range(block):
+                step()
+            n += block
+            dt = time.perf_counter() - t0
+            if dt >= seconds:
+                break
+        wall.append(batch * n / dt)
+        cpu.append(batch * n / max(time.process_time() - c0, 1e-9))
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def _drives(batch: int, dtype, seed: int = 0, n: int = 16) -> np.ndarray:
+    """(n, B, 5) V of random drives cycled through by the plant benchmarks."""
+    return np.random.default_rng(seed).uniform(-1, 1, (n, batch, 5)).astype(dtype)
+
+
+def _cycle(plant, drives: np.ndarray):
+    state = {"i": 0}
+    n = len(drives)
+
+    def step():
+        state["i"] = (state["i"] + 1) % n
+        plant.step(drives[state["i"]])
+
+    return step
+
+
+def fir_rates(batches, dtype=np.float32, per_row: bool = False, seconds: float = 0.3, repeats: int = 3) -> dict:
+    """{str(B): (wall, cpu) plant-steps/s} of the shipped ``fir`` plant (or B perturbed members)."""
+    from plants.fir import FIRPlant, load_fir_plant
+
+    nominal = load_fir_plant().weights
+    out = {}
+    for b in batches:
+        if per_row:
+            rng = np.random.default_rng(b)
+            w = nominal[None] * (1 + 0.1 * rng.standard_normal((b, 1, 1, 1)))
+            plant = FIRPlant(w, dtype=dtype)
+        else:
+            plant = FIRPlant(nominal, batch_size=b, dtype=dtype)
+        out[str(b)] = _rate(_cycle(plant, _drives(b, dtype)), b, seconds, repeats)
+    return out
+
+
+def rig_rates(batches, seconds: float = 0.3, repeats: int = 3) -> dict:
+    """{str(B): (wall, cpu)} plant-steps/s of the rig emulator (float64)."""
+    from plants.rig import RigPlant
+
+    out = {}
+    for b in batches:
+        plant = RigPlant(batch_size=b)
+        out[str(b)] = _rate(_cycle(plant, 0.1 * _drives(b, np.float64)), b, seconds, repeats)
+    return out
+
+
+def env_rates(batches, seconds: float = 0.3, repeats: int = 3) -> tuple[dict, str | None]:
+    """{str(B): wall plant-steps/s} through the TorchRL env's full step (None where unavailable)."""
+    try:
+        import torch
+
+        from plants.envs import make_env
+    except Exception as exc:  # the env lives in another engineer's module; report, do not fail
+        return {str(b): None for b in batches}, f"plants.envs.make_env not importable: {type(exc).__name__}: {exc}"
+    out, err = {}, None
+    for b in batches:
+        try:
+            env = make_env("fir", batch_size=b, scenario="noise", seed=0)
+            td = env.reset()
+            action = torch.zeros(b, 4, dtype=env.action_spec.dtype).uniform_(-0.5, 0.5)
+            state = {"td": td}
+
+            def step():
+                t = state["td"]
+                t.set("action", action)
+                _, state["td"] = env.step_and_maybe_reset(t)
+
+            out[str(b)] = _rate(step, b, seconds, repeats, block=8)[0]
+        except Exception as exc:
+            out[str(b)] = None
+            err = f"B={b}: {type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+    return out, err
+
+
+def gym_rate(seconds: float = 0.3, repeats: int = 3) -> float:
+    """Wall steps/s of one ``avcbench/FIR-v0`` env (plants.gym_envs), random actions, long episode."""
+    from plants.gym_envs import VibrationEnv
+
+    env = VibrationEnv("fir", scenario="noise", episode_steps=10**7)
+    env.reset(seed=0)
+    acts = np.random.default_rng(0).uniform(-1, 1, (16, 4)).astype(np.float32)
+    state = {"i": 0}
+
+    def step():
+        state["i"] = (state["i"] + 1) % 16
+        env.step(acts[state["i"]])
+
+    return _rate(step, 1, seconds, repeats)[0]
+
+
+def identify_timing(seconds_of_data: float = 60.0, repeats: int = 3) -> dict:
+    """Least-squares identification of all 20 paths from one record of ``seconds_of_data`` that
+    drives the five inputs jointly (white noise through the shipped plant plus 1 mV sensor noise).
+    Returns the median total of ``plants.identify.identify`` and its parts on the estimation split."""
+    from plants.fir import load_fir_plant
+    from plants.identify import identify, regressors
+    from plants.measurements import Measurement
+
+    fs = 1000.0
+    n = int(seconds_of_data * fs)
+    rng = np.random.default_rng(0)
+    x = 0.3 * rng.standard_normal((n, 5))
+    d = load_fir_plant().simulate(x[None])[0] + 1e-3 * rng.standard_normal((n, 4))
+    rec = Measurement("perf-synthetic", x, d, ["x0", "x1", "x2", "x3", "x4"], ["d1", "d2", "d3", "d4"], fs)
+    total, reg, lsq, normal = [], [], [], []
+    worst = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = identify([rec], taps=50, method="ls")
+        total.append(time.perf_counter() - t0)
+        worst = float(np.nanmax(res.nmse))
+        n_est = int(0.7 * n)
+        t0 = time.perf_counter()
+        phi = regressors(x[:n_est], 50)
+        reg.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        np.linalg.lstsq(phi, d[:n_est], rcond=None)
+        lsq.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        np.linalg.solve(phi.T @ phi, phi.T @ d[:n_est])
+        normal.append(time.perf_counter() - t0)
+    return {"identify_ls_60s_s": float(np.median(total)), "identify_ls_60s_worst_nmse": worst,
+            "identify_ls_60s_parts_s": {"regressors": float(np.median(reg)), "numpy_lstsq": float(np.median(lsq)),
+                                        "normal_equations_solve": float(np.median(normal))}}
+
+
+def peak_memory_mb(batch: int = 8192, steps: int = 50) -> dict:
+    """tracemalloc peak (MB) while building ``batch`` FIR plants and stepping them ``steps`` times."""
+    from plants.fir import FIRPlant, load_fir_plant
+
+    nominal = load_fir_plant().weights
+    out = {}
+    for label, dtype, per_row in (("float32", np.float32, False), ("float64", np.float64, False),
+                                  ("float32_per_row", np.float32, True)):
+        drives = _drives(batch, dtype, n=4)
+        tracemalloc.start()
+        w = np.broadcast_to(nominal, (batch,) + nominal.shape) if per_row else nominal
+        plant = FIRPlant(w, batch_size=None if per_row else batch, dtype=dtype)
+        for k in range(steps):
+            plant.step(drives[k % 4])
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        del plant
+        out[label] = peak / 2**20
+    return out
+
+
+def evaluate_timing(repeats: int = 3, cli: bool = True) -> dict:
+    """In-process time of ``evaluate("none", "fir", "sim1")`` and, if ``cli``, the command's wall time."""
+    from bench.evaluate import evaluate
+
+    inproc, loops = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ev = evaluate("none", plant="fir", scenario="sim1", seconds=30.0, warmup=5.0, seed=0)
+        inproc.append(time.perf_counter() - t0)
+        loops.append(ev.uncontrolled.seconds_wall + ev.controlled.seconds_wall)
+    out = {"evaluate_none_s": float(np.median(inproc)), "evaluate_none_loops_s": float(np.median(loops))}
+    if cli:
+        exe = Path(sys.executable).with_name("avcbench")
+        cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "bench.cli"]
+        cmd += ["evaluate", "none", "--plant", "fir", "--scenario", "sim1", "--json"]
+        walls = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            walls.append(time.perf_counter() - t0)
+            if proc.returncode != 0:
+                out["evaluate_cli_error"] = proc.stderr.strip().splitlines()[-1:] or [f"exit {proc.returncode}"]
+                break
+        out["evaluate_cli_wall_s"] = float(np.median(walls))
+        out["evaluate_cli_command"] = "avcbench evaluate none --plant fir --scenario sim1 --json"
+    return out
+
+
+def machine() -> dict:
+    """What the figures were measured on."""
+    import platform
+
+    info = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+            "openblas_num_threads_env": os.environ.get("OPENBLAS_NUM_THREADS")}
+    try:
+        info["loadavg_1min"] = os.getloadavg()[0]
+    except OSError:
+        info["loadavg_1min"] = None
+    return info
+
+
+def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=RIG_BATCHES,
+             per_row_batches=PER_ROW_BATCHES, memory_batch: int = 8192, seconds: float = 0.3, repeats: int = 3,
+             identify_seconds: float = 60.0, evaluate: bool = True, cli: bool = True, progress=None) -> dict:
+    """All figures as one JSON-ready dict (see the module docstring). ``progress(msg)`` reports stages."""
+    say = progress or (lambda msg: None)
+    report: dict = {"machine": machine(), "seconds_per_repeat": seconds, "repeats": repeats,
+                    "plant": "fir (shipped, 50 taps), shared weights", "plant_dtype": "float32"}
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        report["torch_threads"] = 1
+    except ImportError:
+        pass
+    say("fir plant, float32")
+    r32 = fir_rates(plant_batches, np.float32, seconds=seconds, repeats=repeats)
+    report["plant_steps_per_s"] = {b: v[0] for b, v in r32.items()}
+    report["plant_steps_per_cpu_s"] = {b: v[1] for b, v in r32.items()}
+    say("fir plant, float64")
+    report["plant_steps_per_s_float64"] = {b: v[0] for b, v in
+                                           fir_rates(plant_batches, np.float64, seconds=seconds, repeats=repeats).items()}
+    say("fir plant, per-row weights")
+    report["fir_per_row_steps_per_s"] = {b: v[0] for b, v in
+                                         fir_rates(per_row_batches, np.float32, per_row=True, seconds=seconds,
+                                                   repeats=repeats).items()}
+    say("rig emulator")
+    report["rig_steps_per_s"] = {b: v[0] for b, v in rig_rates(rig_batches, seconds, repeats).items()}
+    say("TorchRL env")
+    report["env_steps_per_s"], err = env_rates(env_batches, seconds, repeats)
+    if err:
+        report["env_error"] = err
+    say("gymnasium env")
+    report["gym_env_steps_per_s"] = gym_rate(seconds, repeats)
+    say("identification")
+    report.update(identify_timing(identify_seconds, repeats=max(1, min(repeats, 3))))
+    say("peak memory")
+    report[f"peak_memory_mb_b{memory_batch}"] = peak_memory_mb(memory_batch)
+    if evaluate:
+        say("evaluate none")
+        report.update(evaluate_timing(repeats=max(1, min(repeats, 3)), cli=cli))
+    report["machine"]["loadavg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return report
+
+
+def format_report(rep: dict) -> str:
+    """Human-readable summary of ``run_perf``'s dict."""
+    def m(v):
+        return "n/a" if v is None else f"{v / 1e6:.2f} M"
+
+    lines = [f"machine: {rep['machine']['cpus']} CPUs, load {rep['machine'].get('loadavg_1min')} -> "
+             f"{rep['machine'].get('loadavg_1min_end')} (1-min average)"]
+    lines.append("fir plant steps/s (float32 wall | per CPU s | float64 wall):")
+    for b, v in rep["plant_steps_per_s"].items():
+        lines.append(f"  B={b:>5}: {m(v):>9} | {m(rep['plant_steps_per_cpu_s'][b]):>9} | "
+                     f"{m(rep['plant_steps_per_s_float64'][b]):>9}")
+    lines.append("fir per-row weights: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["fir_per_row_steps_per_s"].items()))
+    lines.append("rig: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["rig_steps_per_s"].items()))
+    lines.append("TorchRL env: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["env_steps_per_s"].items())
+                 + (f"  ({rep['env_error']})" if rep.get("env_error") else ""))
+    lines.append(f"gymnasium env (one plant): {rep['gym_env_steps_per_s'] / 1e3:.1f} k steps/s")
+    lines.append(f"LS identification, 20 paths, 60 s: {rep['identify_ls_60s_s']:.2f} s "
+                 f"(parts: {', '.join(f'{k} {v:.2f} s' for k, v in rep['identify_ls_60s_parts_s'].items())})")
+    for k, v in rep.items():
+        if k.startswith("peak_memory_mb"):
+            lines.append(f"{k}: " + ", ".join(f"{lab} {mb:.0f} MB" for lab, mb in v.items()))
+    if "evaluate_none_s" in rep:
+        lines.append(f"evaluate none fir sim1: {rep['evaluate_none_s']:.2f} s in process "
+                     f"(loops {rep['evaluate_none_loops_s']:.2f} s)"
+                     + (f", {rep['evaluate_cli_wall_s']:.2f} s wall as a command" if "evaluate_cli_wall_s" in rep else ""))
+    return "\n".join(lines)
