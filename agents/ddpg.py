@@ -52,7 +52,8 @@ def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log
     C.seed_everything(cfg.seed, cfg.threads)
     a = make_agent(cfg)
     noise = C.BandNoise(cfg.num_envs, cfg.explore_sigma_init_v, cfg.explore_sigma_end_v,
-                        cfg.explore_anneal_steps // cfg.num_envs, cfg.explore_band_hz, seed=cfg.seed)
+                        cfg.explore_anneal_steps // cfg.num_envs, cfg.explore_band_hz, seed=cfg.seed,
+                        white_v=cfg.explore_white_v)
     actor, loss = a["actor"], a["loss"]
 
     def behaviour(obs):

@@ -72,25 +72,35 @@ class History:
     """B rows of the last ``length`` samples of a feature array of shape ``feature_shape``.
 
     ``push(v)`` with v (B, *lead_shape, *feature_shape); ``window()`` -> (B, *lead_shape, length,
-    *feature_shape), time index 0 the newest sample (a view into a buffer of 2*length samples,
-    valid until the next push). ``lead_shape`` puts channels before time, which lets a batched
-    matmul contract over them with the time-and-feature block contiguous."""
+    *feature_shape), time index 0 the newest sample (a view, valid until the next push). ``lead_shape``
+    puts channels before time, which lets a batched matmul contract over them with the time-and-feature
+    block contiguous. The buffer holds ``RING`` windows: a push writes one sample, and once every
+    (RING - 1) * length pushes the newest length - 1 samples are block-copied to the far end (the FIR
+    plant's scheme), so the window is always contiguous without writing every sample twice."""
+
+    RING = 8
 
     def __init__(self, batch_size: int, length: int, feature_shape=(), dtype=np.float64, lead_shape=()):
         self.length = int(length)
         self.shape = tuple(feature_shape)
         self._lead = (slice(None),) * (1 + len(tuple(lead_shape)))
-        self._buf = np.zeros((batch_size,) + tuple(lead_shape) + (2 * self.length,) + self.shape, dtype=dtype)
-        self._pos = 0
+        self._rows = self.RING * self.length
+        self._buf = np.zeros((batch_size,) + tuple(lead_shape) + (self._rows,) + self.shape, dtype=dtype)
+        self._pos = self._rows - self.length
 
     def clear(self) -> None:
         self._buf[:] = 0
-        self._pos = 0
+        self._pos = self._rows - self.length
 
     def push(self, v: np.ndarray) -> None:
-        self._pos = (self._pos - 1) % self.length
-        self._buf[self._lead + (self._pos,)] = v
-        self._buf[self._lead + (self._pos + self.length,)] = v
+        pos = self._pos - 1
+        if pos < 0:
+            keep = self.length - 1
+            lead = self._lead
+            self._buf[lead + (slice(self._rows - keep, self._rows),)] = self._buf[lead + (slice(0, keep),)]
+            pos = self._rows - self.length
+        self._pos = pos
+        self._buf[self._lead + (pos,)] = v
 
     def oldest(self) -> np.ndarray:
         """The sample that the next push drops out of the window."""

@@ -50,7 +50,7 @@ class CommonConfig:
     """Exciter during training (the paper: 50-60 Hz narrow-band noise)."""
     random_tones: int = 0
     """Extra random in-band sines per env row (0 = the paper's noise only)."""
-    num_envs: int = 128
+    num_envs: int = 64
     """Plants stepped together (rows of the batched env)."""
     episode_steps: int = 2_000
     """Steps per episode (truncation); the paper used 1e5."""
@@ -58,8 +58,8 @@ class CommonConfig:
     """Plant-steps (transitions) to train for, summed over rows."""
     seed: int = 0
     """Seeds torch, the env and the exploration noise."""
-    gamma: float = 0.9
-    """Discount."""
+    gamma: float = 0.95
+    """Discount (the paper: 1; 0.95 spans ~one period of the 50-60 Hz band; --set gamma=1 for the paper's)."""
     obs_scale: float = 10.0
     """Observation scale applied first in the actor and critic (V -> ~unit)."""
     reward_scale: float | str = "auto"
@@ -68,7 +68,7 @@ class CommonConfig:
     """Hidden widths of actor and critic (the paper: three layers of 200 tanh units)."""
     threads: int = 2
     """torch.set_num_threads during training."""
-    eval_every_steps: int = 250_000
+    eval_every_steps: int = 50_000
     """Evaluate on sim1 every this many plant-steps (0: never)."""
     eval_seconds: float = 4.5
     """Scored seconds of each periodic sim1 evaluation (after a 1.5 s warm-up)."""
@@ -95,31 +95,33 @@ class OffPolicyConfig(CommonConfig):
 
     buffer_size: int = 1_000_000
     """FIFO replay capacity (transitions)."""
-    batch_size: int = 256
+    batch_size: int = 64
     """Transitions per gradient step."""
-    learning_starts: int = 50_000
+    learning_starts: int = 10_000
     """Plant-steps collected before the first update."""
     updates_per_step: int = 1
     """Gradient steps per batched env step (num_envs transitions)."""
     tau: float = 0.005
     """Target-network soft-update rate (SoftUpdate)."""
-    critic_warmup_updates: int = 1000
+    critic_warmup_updates: int = 1500
     """Critic-only gradient steps before the actor starts to move (a random critic's action gradient
     drives the feedback gain up and the loop unstable through the model's large out-of-band gain)."""
     loss_function: str = "smooth_l1"
     """Critic regression loss (smooth_l1 keeps the rare unstable transitions from dominating)."""
-    lr_actor: float = 1e-4
+    lr_actor: float = 1e-5
     """Actor learning rate (Adam)."""
-    lr_critic: float = 1e-3
+    lr_critic: float = 5e-4
     """Critic learning rate (Adam)."""
-    explore_sigma_init_v: float = 0.3
+    explore_sigma_init_v: float = 0.1
     """RMS (V) of the band-limited exploration noise at the start."""
     explore_sigma_end_v: float = 0.05
     """RMS (V) of the exploration noise after the annealing."""
-    explore_anneal_steps: int = 2_000_000
+    explore_anneal_steps: int = 600_000
     """Plant-steps over which the noise RMS is annealed linearly."""
-    explore_band_hz: tuple = (45.0, 65.0)
+    explore_band_hz: tuple = (50.0, 60.0)
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
+    explore_white_v: float = 0.002
+    """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -227,8 +229,11 @@ class ValueMLP(nn.Module):
 
 def make_replay_buffer(size: int, batch_size: int):
     """FIFO storage (oldest transitions overwritten), uniform sampling: the paper's FIFO replay."""
+    import logging
+
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout (breaks --json)
     return TensorDictReplayBuffer(storage=LazyTensorStorage(int(size)), batch_size=int(batch_size))
 
 
@@ -240,10 +245,11 @@ class BandNoise:
     in chunks with per-row filter state; seeded. ``next()`` -> (B, 4) float32 tensor."""
 
     def __init__(self, batch: int, sigma_init_v: float, sigma_end_v: float, anneal_steps: int,
-                 band_hz=(45.0, 65.0), fs_hz: float = 1000.0, seed: int = 0, chunk: int = 1000):
+                 band_hz=(45.0, 65.0), fs_hz: float = 1000.0, seed: int = 0, chunk: int = 1000,
+                 white_v: float = 0.0):
         from scipy.signal import butter, sosfilt
 
-        self.b, self.chunk = batch, chunk
+        self.b, self.chunk, self.white_v = batch, chunk, float(white_v)
         self.sigma_init, self.sigma_end, self.anneal = sigma_init_v, sigma_end_v, max(1, int(anneal_steps))
         self.sos = butter(4, list(band_hz), btype="bandpass", fs=fs_hz, output="sos")
         self.rng = np.random.default_rng([seed, 0xB0B])
@@ -266,8 +272,9 @@ class BandNoise:
         if self.pos >= self.chunk:
             x, self.zi = sosfilt(self.sos, self.rng.standard_normal((self.b, N_ACT, self.chunk)), axis=-1, zi=self.zi)
             self.buf = np.ascontiguousarray(np.moveaxis(x * self.unit, -1, 0), dtype=np.float32)
+            self.white = (self.white_v * self.rng.standard_normal(self.buf.shape)).astype(np.float32)
             self.pos = 0
-        out = torch.from_numpy(self.buf[self.pos]) * self.sigma_v
+        out = torch.from_numpy(self.buf[self.pos]) * self.sigma_v + torch.from_numpy(self.white[self.pos])
         self.pos += 1
         self.calls += 1
         return out

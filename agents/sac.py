@@ -32,7 +32,7 @@ AGENT = "sac"
 class SACConfig(C.OffPolicyConfig):
     """SAC settings (defaults: the shipped sac policy)."""
 
-    lr_actor: float = 3e-4
+    lr_actor: float = 1e-5
     """Actor learning rate (Adam)."""
     lr_alpha: float = 3e-4
     """Temperature learning rate (Adam)."""

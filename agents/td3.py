@@ -31,7 +31,7 @@ class TD3Config(C.OffPolicyConfig):
     """Clip of the smoothing noise (V)."""
     policy_delay: int = 2
     """Critic steps per actor (and target) step."""
-    lr_actor: float = 3e-4
+    lr_actor: float = 1e-5
     """Actor learning rate (Adam)."""
     grad_clip: float = 10.0
     """Gradient-norm clip of actor and critics."""
@@ -59,7 +59,8 @@ def train(cfg: TD3Config, out, resume: bool = False, progress: bool = True, log=
     C.seed_everything(cfg.seed, cfg.threads)
     a = make_agent(cfg)
     noise = C.BandNoise(cfg.num_envs, cfg.explore_sigma_init_v, cfg.explore_sigma_end_v,
-                        cfg.explore_anneal_steps // cfg.num_envs, cfg.explore_band_hz, seed=cfg.seed)
+                        cfg.explore_anneal_steps // cfg.num_envs, cfg.explore_band_hz, seed=cfg.seed,
+                        white_v=cfg.explore_white_v)
     actor, loss = a["actor"], a["loss"]
     n_upd = [0]
     last_actor_loss = [0.0]

@@ -3,6 +3,7 @@ as a ``click.Command`` named ``command`` and is imported only when it is run (st
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import click
@@ -58,6 +59,9 @@ def cli():
 def main(argv=None):
     """Console entry point. Bad input (``plants.errors.BadInput`` or a click usage error) exits 2 with
     one line on stderr; other failures exit 1."""
+    # Single-threaded BLAS unless the user says otherwise: the products here are small, and on a
+    # loaded 2-core machine OpenBLAS threads made them 10-30x slower (bench/perf.py measures it).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from plants.errors import BadInput
 
     try:

@@ -56,35 +56,41 @@ def run_loop(plant, controller: Controller | None, x0: np.ndarray) -> Run:
         return Run(x0, y, np.zeros((b, t, N_ACTUATORS)), stable, np.zeros(b), time.perf_counter() - t0)
     controller.reset(b)
     sensors = np.zeros((b, t, 4))
-    drives = np.zeros((b, t, N_ACTUATORS))
+    drives = np.zeros((b, t, N_ACTUATORS))   # u(n) as commanded (non-finite set to 0), clipped after the loop
     stable = np.ones(b, bool)
-    clipped = np.zeros(b)
+    fn = np.zeros((b, 5))                    # the plant's drive at sample n: [x0(n), clip(u(n))]
+    act = fn[:, 1:]
+    x0t = np.ascontiguousarray(x0.T)          # (T, B): x0t[n] is one contiguous row
     y_prev = np.zeros((b, 4))
-    u_full = np.zeros((b, 5))
     uses_ref = controller.uses_reference
+    lim, big = DRIVE_LIMIT_V, UNBOUNDED_V
+    minimum, maximum = np.minimum, np.maximum
     for n in range(t):
-        u = controller.step(y_prev, x0[:, n] if uses_ref else None)
-        u = np.asarray(u, dtype=np.float64).reshape(b, N_ACTUATORS)
-        bad = ~np.isfinite(u)
-        if bad.any():
-            u = np.where(bad, 0.0, u)
-            stable &= ~bad.any(axis=1)
-        at_limit = np.abs(u) >= DRIVE_LIMIT_V
-        clipped += at_limit.any(axis=1)
-        u = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
-        u_full[:, 0] = x0[:, n]
-        u_full[:, 1:] = u
-        y = plant.step(u_full)
-        drives[:, n] = u
-        ok = np.isfinite(y).all(axis=1) & (np.abs(y) < UNBOUNDED_V).all(axis=1)
-        if not ok.all():
+        u = controller.step(y_prev, x0t[n] if uses_ref else None)
+        drives[:, n] = u                      # casts to float64; raises if the shape is wrong
+        un = drives[:, n]
+        s = float(un.sum())
+        if s - s != 0.0:                      # NaN or inf somewhere (one reduction instead of isfinite)
+            bad = ~np.isfinite(un)
+            if bad.any():
+                un[bad] = 0.0
+                stable &= ~bad.any(axis=1)
+        fn[:, 0] = x0t[n]
+        minimum(un, lim, out=act)
+        maximum(act, -lim, out=act)
+        y = plant.step(fn)
+        if not (float(y.max()) < big and float(y.min()) > -big):  # also catches NaN
+            ok = np.isfinite(y).all(axis=1) & (np.abs(y) < big).all(axis=1)
             stable &= ok
-            y = np.where(ok[:, None], y, np.nan_to_num(np.clip(y, -UNBOUNDED_V, UNBOUNDED_V)))
-            if not stable.any():
+            y = np.where(ok[:, None], y, np.nan_to_num(np.clip(y, -big, big)))
+            if not stable.any():  # every row unbounded: hold the last sample so scores say so
                 sensors[:, n:] = y[:, None, :]
+                drives[:, n + 1:] = drives[:, n:n + 1]
                 break
         sensors[:, n] = y
         y_prev = y
+    clipped = (np.abs(drives) >= lim).any(axis=2).sum(axis=1).astype(float)
+    np.clip(drives, -lim, lim, out=drives)
     return Run(x0, sensors, drives, stable, clipped / t, time.perf_counter() - t0, controller.info())
 
 

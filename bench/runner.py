@@ -12,9 +12,9 @@ contract's evaluate JSON, ok only>, "error": str, "wall_s": float, "cpu_s": floa
 
 The cache key is the SHA-256 of the cell (controller spec, training seed, plant, scenario, seed,
 evaluation settings) and the *code version*: a hash of the package sources that evaluation runs
-(``plants/``, ``agents/``, ``bench/evaluate.py``, ``bench/metrics.py``), the shipped data
-(``plants/data``), the controller's own policy/checkpoint or external module, and the versions of
-python, numpy, scipy and torch. A cell whose record with the same key says ``ok`` is not run again,
+(``plants/``, ``bench/evaluate.py``, ``bench/metrics.py``), the shipped data (``plants/data``), the
+controller's own ``agents`` modules and every ``agents`` module they import, its policy/checkpoint or
+external module, and the versions of python, numpy, scipy, torch, control and filterpy. A cell whose record with the same key says ``ok`` is not run again,
 so an interrupted run resumes where it stopped; failed and unavailable cells are always retried.
 
 Workers: ``concurrent.futures.ProcessPoolExecutor(jobs)`` (fork start on Linux, one torch thread per
@@ -61,18 +61,19 @@ _BASE_VERSION: str | None = None
 
 
 def base_code_version() -> str:
-    """Hash of what every evaluation runs: package sources, shipped plant data, library versions."""
+    """Hash of what every evaluation runs whatever the controller: ``plants/`` sources and shipped
+    data, ``bench/evaluate.py`` and ``bench/metrics.py``, and the library versions."""
     global _BASE_VERSION
     if _BASE_VERSION is None:
         from importlib.metadata import PackageNotFoundError, version
 
         h = hashlib.sha256()
-        files = [p for d in ("plants", "agents") for p in (ROOT / d).rglob("*.py") if "__pycache__" not in p.parts]
+        files = [p for p in (ROOT / "plants").rglob("*.py") if "__pycache__" not in p.parts]
         files += [ROOT / "bench" / "evaluate.py", ROOT / "bench" / "metrics.py"]
         files += [p for p in (ROOT / "plants" / "data").rglob("*") if p.is_file()]
         _hash_files(h, files)
         libs = {"python": platform.python_version()}
-        for lib in ("numpy", "scipy", "torch", "control"):
+        for lib in ("numpy", "scipy", "torch", "control", "filterpy"):
             try:
                 libs[lib] = version(lib)
             except PackageNotFoundError:
@@ -82,28 +83,94 @@ def base_code_version() -> str:
     return _BASE_VERSION
 
 
+def _agents_file(module: str) -> Path | None:
+    parts = module.split(".")
+    if parts[0] != "agents":
+        return None
+    base = ROOT.joinpath(*parts)
+    for cand in (base.with_suffix(".py"), base / "__init__.py"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def agents_closure(files) -> list:
+    """``files`` plus every ``agents`` module they import, transitively (read from the source's
+    import statements, including imports inside functions), so that a controller's cache key moves
+    with its own code and not with the code of unrelated controllers."""
+    import ast
+
+    seen: set = set()
+    todo = [Path(f) for f in files if f is not None]
+    for m in ("agents", "agents.base", "agents.registry"):   # what evaluate() itself imports
+        todo.append(_agents_file(m))
+    while todo:
+        f = todo.pop()
+        if f is None or f in seen or not f.is_file():
+            continue
+        seen.add(f)
+        try:
+            tree = ast.parse(f.read_text(encoding="utf-8"))
+        except (SyntaxError, UnicodeDecodeError):
+            continue
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if node.level:   # relative import: from the file's package, level-1 packages up
+                    pkg = _module_name(f).split(".")
+                    if f.name != "__init__.py":
+                        pkg = pkg[:-1]
+                    pkg = pkg[:len(pkg) - (node.level - 1)]
+                    mod = ".".join(pkg + ([mod] if mod else []))
+                names = [mod] + [f"{mod}.{a.name}" for a in node.names]
+            for name in names:
+                todo.append(_agents_file(name))
+    return sorted(seen)
+
+
+def _module_name(path: Path) -> str:
+    try:
+        rel = path.resolve().relative_to(ROOT)
+    except ValueError:
+        return path.stem
+    parts = list(rel.with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
 def controller_code_version(spec: ControllerSpec, checkpoint: Path | None = None) -> str:
-    """Base code version plus the controller's own files (shipped policy, checkpoint, external module)."""
+    """Base code version plus the controller's own files: its ``agents`` modules and what they import,
+    its shipped policy or checkpoint, or its external module (and distribution version)."""
     from agents import registry
 
     h = hashlib.sha256(base_code_version().encode())
-    files: list[Path] = []
+    data: list = []      # non-source files (policies, checkpoints)
+    sources: list = []   # python modules whose agents imports are followed
     name = spec.name
     if checkpoint is not None:
-        files.append(Path(checkpoint))
+        data.append(Path(checkpoint))
+        sources.append(_agents_file("agents.mlp"))
     elif name in registry._EXTRA:
-        files.append(_module_file(getattr(registry._EXTRA[name], "__module__", None)))
-    elif name in registry.POLICIES:
-        files.append(registry.policy_path(name))
+        sources.append(_module_file(getattr(registry._EXTRA[name], "__module__", None)))
     elif name in registry.BUILTIN:
-        pass  # agents/ sources are in the base version
+        sources.append(_module_file(registry.BUILTIN[name].partition(":")[0]))
+    elif name in registry.POLICIES:
+        data.append(registry.policy_path(name))
+        sources.append(_agents_file("agents.mlp"))
     elif name in registry._external():
         ep = registry._external()[name]
-        files.append(_module_file(ep.module))
+        sources.append(_module_file(ep.module))
         h.update(f"{ep.dist.name if ep.dist else ''}=={ep.dist.version if ep.dist else ''}".encode())
     elif name and Path(name).is_file():
-        files.append(Path(name))
-    for f in files:
+        data.append(Path(name))
+        sources.append(_agents_file("agents.mlp"))
+    for f in agents_closure([x for x in sources if x is not None]):
+        h.update(str(f).encode() + b"\0" + f.read_bytes() + b"\0")
+    for f in data:
         if f is not None and f.is_file():
             h.update(f.read_bytes())
     return h.hexdigest()

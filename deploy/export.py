@@ -2,6 +2,7 @@
 record the test vectors, generate the sources and write them.
 
     export_controller("ddpg", "out/ddpg")      # agents/policies/ddpg.pt
+    export_controller("lqg", "out/lqg")        # designed on fir; fxlms / fxlms-fb adapt on fir/sim1 first
     export_controller("runs/my_actor.pt", "out/mine", prefix="mine")
     top_controller("leaderboard/results.json") # the leaderboard's best exportable controller
 """
@@ -22,9 +23,13 @@ from deploy.vectors import record_closed_loop
 from plants.errors import BadInput
 
 SHIPPED_POLICIES = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr")
-# Linear controllers: generators exist (deploy.linear_c); the CLI wiring waits for their frozen matrices.
+# Linear controllers (deploy.linear_c): designed on the ``fir`` model; the adaptive ones adapt on fir/sim1
+# for LINEAR_ADAPT_S seconds, then freeze; the test vectors are the frozen Python controller on fir/sim1.
 LINEAR_CONTROLLERS = ("fxlms", "fxlms-fb", "lqg")
-EXPORTABLE = SHIPPED_POLICIES
+LINEAR_MODEL, LINEAR_PLANT, LINEAR_SCENARIO = "fir", "fir", "sim1"
+LINEAR_ADAPT_S = 10.0
+FADE_IN_SAMPLES = 500  # the recorded exciter fades in over 0.5 s
+EXPORTABLE = SHIPPED_POLICIES + LINEAR_CONTROLLERS
 TOP_PLANT, TOP_SCENARIO = "rig", "sim1"
 
 # Keys that mark a stochastic policy file (a distribution head) rather than a deterministic actor.
@@ -43,16 +48,19 @@ def resolve_actor_path(controller: str) -> Path:
             raise BadInput(f"no shipped policy {controller} ({path} is missing; train one with "
                            f"avcbench train {controller.split('-')[0]} ...)")
         return path
-    if controller in LINEAR_CONTROLLERS:
-        raise BadInput(f"CONTROLLER {controller}: exporting the linear controllers from the command line is not "
-                       f"wired yet (use deploy.linear_c.export_state_space / export_fir_bank)")
     path = Path(controller)
     if not path.exists():
-        raise BadInput(f"CONTROLLER {controller}: neither a shipped policy ({', '.join(SHIPPED_POLICIES)}) "
-                       f"nor an existing checkpoint file")
+        raise BadInput(f"CONTROLLER {controller}: neither a shipped policy ({', '.join(SHIPPED_POLICIES)}), "
+                       f"a linear controller ({', '.join(LINEAR_CONTROLLERS)}) nor an existing checkpoint file")
     if not path.is_file():
         raise BadInput(f"CONTROLLER {controller}: is not a file")
     return path
+
+
+def check_controller(controller: str) -> None:
+    """Refuse a CONTROLLER that cannot be exported (before any slow work)."""
+    if controller not in LINEAR_CONTROLLERS:
+        resolve_actor_path(controller)
 
 
 def _refuse_stochastic(path: Path) -> None:
@@ -124,6 +132,8 @@ def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "av
     prefix = cgen.check_prefix(prefix)
     if steps < 1000:
         raise BadInput(f"--steps {steps}: at least 1000 closed-loop steps are needed (the ring wraps every 50)")
+    if controller in LINEAR_CONTROLLERS:
+        return export_linear(controller, out_dir, prefix=prefix, steps=steps, seed=seed)
     path = resolve_actor_path(controller)
     _refuse_stochastic(path)
     actor, meta = load_actor(path)
@@ -140,5 +150,78 @@ def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "av
                      "vector_sensor_rms_v": float(np.sqrt(np.mean(inputs.astype(np.float64) ** 2)))})
     written = cgen.write_sources(out_dir, files, manifest)
     manifest["files"] = sorted(p.name for p in written)
+    manifest["out"] = str(out_dir)
+    return manifest
+
+
+def frozen_linear_controller(controller: str, seed: int = 0, adapt_s: float = LINEAR_ADAPT_S):
+    """Build ``fxlms``, ``fxlms-fb`` or ``lqg`` with its default options on the ``fir`` design model; the
+    adaptive two run ``adapt_s`` seconds on fir/sim1 (exciter seed ``seed``) and are then frozen.
+    Returns (controller, the plant it was adapted on, a one-line description of how it was made)."""
+    from agents.base import DesignContext
+    from agents.registry import make_controller
+    from deploy.vectors import run_on_plant
+    from plants.registry import make_plant
+    from plants.scenarios import make_scenario
+
+    ctx = DesignContext(model=LINEAR_MODEL, plant=LINEAR_PLANT, scenario=LINEAR_SCENARIO, batch_size=1, seed=seed)
+    ctrl = make_controller(controller, ctx)
+    plant = make_plant(LINEAR_PLANT, batch_size=1, seed=seed)
+    if controller == "lqg":
+        return ctrl, plant, f"lqg designed on model {LINEAR_MODEL} (default options)"
+    n = int(round(adapt_s * ctx.fs_hz))
+    x0 = make_scenario(LINEAR_SCENARIO, ctx.fs_hz).drive(n, ctx.fs_hz, seed=seed, batch=1)[0]
+    run_on_plant(ctrl, plant, x0)
+    if ctrl.info()["diverged"]:
+        raise RuntimeError(f"{controller} diverged during its {adapt_s:g} s adaptation on {LINEAR_PLANT}/{LINEAR_SCENARIO}")
+    ctrl.freeze()
+    return ctrl, plant, (f"{controller} (default options, model {LINEAR_MODEL}) adapted {adapt_s:g} s on "
+                         f"{LINEAR_PLANT}/{LINEAR_SCENARIO} (seed {seed}), then frozen")
+
+
+def export_linear(controller: str, out_dir: str | Path, *, prefix: str = "avc", steps: int = 10_000,
+                  seed: int = 0, adapt_s: float = LINEAR_ADAPT_S) -> dict[str, Any]:
+    """Export ``fxlms`` (FIR bank on x0), ``fxlms-fb`` (FIR bank in IMC form) or ``lqg`` (state space in
+    observer form with the applied-drive history) as C sources. The test vectors: ``steps`` closed-loop
+    samples of the frozen Python controller from reset on fir/sim1 (exciter seed ``seed + 1``)."""
+    from deploy import linear_c
+    from deploy.vectors import run_on_plant
+    from plants.scenarios import make_scenario
+
+    if controller not in LINEAR_CONTROLLERS:
+        raise BadInput(f"CONTROLLER {controller}: not a linear controller ({', '.join(LINEAR_CONTROLLERS)})")
+    ctrl, plant, made = frozen_linear_controller(controller, seed=seed, adapt_s=adapt_s)
+    fs = plant.fs_hz
+    x0 = make_scenario(LINEAR_SCENARIO, fs).drive(steps, fs, seed=seed + 1, batch=1)[0]
+    # a raised-cosine fade-in: switched on abruptly, the tones' broadband onset rings the identified plant's
+    # large out-of-band gains up to ~20 V at the sensors (beyond the +-10 V ADC), where a float32 input's
+    # last bit is 2e-6 V and round-off, not the kernel, would set the error
+    fade = min(FADE_IN_SAMPLES, steps // 4)
+    x0[:fade] *= 0.5 - 0.5 * np.cos(np.pi * np.arange(fade) / fade)
+    inputs, drives = run_on_plant(ctrl, plant, x0, record=True)
+    if ctrl.info().get("diverged"):
+        raise RuntimeError(f"{controller}: the frozen controller tripped its divergence guard while recording")
+    provenance = (f"{steps} closed-loop steps of the frozen Python {controller} from reset on "
+                  f"{LINEAR_PLANT}/{LINEAR_SCENARIO} (exciter seed {seed + 1}, faded in over {fade} samples); {made}")
+    # replayed in closed loop through the plant's secondary paths: the fxlms-fb and lqg compensators are
+    # unstable on their own (IMC / internal-model poles on the tones), stable only in their loop
+    common = dict(prefix=prefix, provenance=provenance, loop=plant.weights[:, 1:, :])
+    if controller == "fxlms":
+        manifest = linear_c.export_fir_bank(ctrl.effective_filters(0), out_dir, controller, inputs, drives,
+                                            source="reference", **common)
+    elif controller == "fxlms-fb":
+        w, g = ctrl.effective_imc(0)
+        manifest = linear_c.export_fir_bank(w, out_dir, controller, inputs, drives, source="sensors",
+                                            secondary=g, **common)
+    else:
+        a, b, c, d, f, bf, df = ctrl.observer_form()
+        manifest = linear_c.export_state_space(a, b, c, d, out_dir, controller, inputs, drives,
+                                               drive_history=(f, bf, df), **common)
+    extra = {"controller": controller, "seed": seed, "made": made,
+             "vector_drive_rms_v": float(np.sqrt(np.mean(drives.astype(np.float64) ** 2))),
+             "vector_sensor_rms_v": float(np.sqrt(np.mean(inputs[:, :4].astype(np.float64) ** 2)))}
+    manifest.update(extra)
+    # the manifest on disk gets the same fields
+    cgen.write_sources(out_dir, {}, {k: v for k, v in manifest.items() if k != "files"})
     manifest["out"] = str(out_dir)
     return manifest

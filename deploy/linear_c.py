@@ -185,9 +185,19 @@ def _check_vectors(test_inputs, test_outputs, n_inputs: int) -> tuple[np.ndarray
     return x.astype(np.float32), np.clip(y, -DRIVE_LIMIT_V, DRIVE_LIMIT_V).astype(np.float32)
 
 
+def _check_loop(loop, steps: int):
+    if loop is None:
+        return None
+    plant = np.asarray(loop, dtype=np.float64)
+    if plant.ndim != 3 or plant.shape[:2] != (4, 4) or plant.shape[2] < 1 or not np.all(np.isfinite(plant)):
+        raise BadInput(f"closed-loop vectors: the plant's secondary paths must be finite (4, 4, Ns), got {plant.shape}")
+    return plant
+
+
 def _write(p: str, out_dir, *, kind: str, description: str, model_hash: str, uses_reference: bool,
            macros: list[str], fields: list[str], body: str, after: str, weights: dict[str, tuple[np.ndarray, str]],
-           naive: dict[str, tuple[np.ndarray, str]], inputs, outputs, provenance: str, extra: dict) -> dict[str, Any]:
+           naive: dict[str, tuple[np.ndarray, str]], inputs, outputs, provenance: str, extra: dict,
+           loop=None) -> dict[str, Any]:
     P = p.upper()
     weights_bytes = int(sum(a.size for a, _ in weights.values()) * 8)
     files = {
@@ -207,24 +217,28 @@ def _write(p: str, out_dir, *, kind: str, description: str, model_hash: str, use
         "bench.c": cgen.bench_c(p),
         "Makefile": cgen.makefile(p),
     }
-    files[f"{p}_vectors.h"], files[f"{p}_vectors.c"] = cgen.vectors_sources(p, inputs, outputs, provenance)
+    files[f"{p}_vectors.h"], files[f"{p}_vectors.c"] = cgen.vectors_sources(p, inputs, outputs, provenance, loop)
     manifest = {"generator": cgen.GENERATOR, "kind": kind, "prefix": p, "description": description,
                 "model_hash": model_hash, "weights_bytes": weights_bytes, "uses_reference": uses_reference,
-                "vector_steps": int(inputs.shape[0]), "tolerance_v": cgen.TOLERANCE_V, "vectors": provenance, **extra}
+                "vector_steps": int(inputs.shape[0]), "tolerance_v": cgen.TOLERANCE_V, "vectors": provenance,
+                "replay": "closed-loop" if loop is not None else "open-loop", **extra}
     written = cgen.write_sources(out_dir, files, manifest)
     manifest["files"] = sorted(w.name for w in written)
     return manifest
 
 
 def export_state_space(A, B, C, D, out_dir: str | Path, name: str, test_inputs, test_outputs, *,
-                       prefix: str = "avc", provenance: str = "", drive_history=None) -> dict[str, Any]:
+                       prefix: str = "avc", provenance: str = "", drive_history=None, loop=None) -> dict[str, Any]:
     """Export u(n) = C x(n) + D v(n), x(n+1) = A x(n) + B v(n) (x(0) = 0) as C sources in ``out_dir``.
 
     A (nx, nx), B (nx, n_in), C (4, nx), D (4, n_in); n_in = 4 (sensors y(n-1) in V) or 5 (then
     x0(n) in V last). drive_history: optional (F (nf, 4, Lh), Bf (nx, nf), Df (4, nf)) adding
     f(n) = sum_k F[:, :, k] s(n-1-k) of the applied drives s (see the module docstring).
     test_inputs (T, n_in) float32-representable V and test_outputs (T, 4) V: the Python controller's
-    drives on that sequence (clipped to +-2 V here). Returns the manifest."""
+    drives on that sequence (clipped to +-2 V here). loop: optional secondary paths (4, 4, Ns) of the
+    linear plant the vectors were recorded on (driven by exactly test_outputs): the test bench then
+    replays in closed loop (``cgen.VEC_LOOP_C``), needed when the controller is unstable on its own.
+    Returns the manifest."""
     p = cgen.check_prefix(prefix)
     A, B, C, D = (np.atleast_2d(np.asarray(m, dtype=np.float64)) for m in (A, B, C, D))
     nx = A.shape[0]
@@ -269,18 +283,19 @@ def export_state_space(A, B, C, D, out_dir: str | Path, name: str, test_inputs, 
                     + (f", {nf} drive-history features over {lh} samples" if nf else ""),
         model_hash=_hash(*arrays, extra=name), uses_reference=n_in == 5, macros=macros, fields=fields,
         body=SS_BODY.replace("@HISTORY@", history), after=after, weights=weights, naive=naive,
-        inputs=inputs, outputs=outputs,
+        inputs=inputs, outputs=outputs, loop=_check_loop(loop, inputs.shape[0]),
         provenance=provenance or f"{inputs.shape[0]} steps of the Python reference of {name}",
         extra={"states": nx, "inputs": n_in, "drive_history_features": nf, "drive_history_taps": lh})
 
 
 def export_fir_bank(W, out_dir: str | Path, name: str, test_inputs, test_outputs, *, source: str = "reference",
-                    secondary=None, prefix: str = "avc", provenance: str = "") -> dict[str, Any]:
+                    secondary=None, prefix: str = "avc", provenance: str = "", loop=None) -> dict[str, Any]:
     """Export a bank of frozen FIR filters W (4, n_src, L) (see the module docstring) as C sources.
 
     source: "reference" (n_src = 1, s = x0(n); kernel inputs: 4 sensors then x0) or "sensors" (n_src = 4,
     s = y(n-1)); secondary: optional G (4, 4, Lg) for the IMC form (source must be "sensors").
-    test_inputs (T, 4 or 5) V, test_outputs (T, 4) V from the Python reference. Returns the manifest."""
+    test_inputs (T, 4 or 5) V, test_outputs (T, 4) V from the Python reference; loop as for
+    ``export_state_space``. Returns the manifest."""
     p = cgen.check_prefix(prefix)
     W = np.asarray(W, dtype=np.float64)
     if W.ndim != 3 or W.shape[0] != 4 or W.shape[2] < 1:
@@ -322,5 +337,5 @@ def export_fir_bank(W, out_dir: str | Path, name: str, test_inputs, test_outputs
         p, out_dir, kind="fir_bank", description=f"{name}: frozen FIR filter bank ({taps} taps, {form})",
         model_hash=_hash(*arrays, extra=name + source), uses_reference=source == "reference", macros=macros,
         fields=fields, body=body, after=after, weights=weights, naive=naive, inputs=inputs, outputs=outputs,
-        provenance=provenance or f"{inputs.shape[0]} steps of the Python reference of {name}",
+        loop=_check_loop(loop, inputs.shape[0]), provenance=provenance or f"{inputs.shape[0]} steps of the Python reference of {name}",
         extra={"taps": taps, "source": source, "secondary_taps": None if G is None else int(G.shape[2])})

@@ -95,7 +95,8 @@ def run_on_plant(controller: Controller, plant, x0: np.ndarray, record: bool = F
     record=False: an adaptation run (nothing returned). record=True: sensor and reference samples
     are rounded to float32 before the controller sees them (the C kernel takes float32, so it is
     given exactly the same numbers) and (inputs (T, 4 or 5) float32: y(n-1) [, x0(n)] V, drives
-    (T, 4) float32: the clipped answers, V) is returned."""
+    (T, 4) float32: the clipped answers, V) is returned; the plant is then driven by exactly these
+    float32 drives (as the kernel gives them), which a closed-loop replay relies on."""
     x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
     if record:
         x0 = x0.astype(np.float32).astype(np.float64)
@@ -113,6 +114,7 @@ def run_on_plant(controller: Controller, plant, x0: np.ndarray, record: bool = F
         u = np.asarray(controller.step(y_prev, x0[k:k + 1] if uses_ref else None), dtype=np.float64).reshape(1, -1)
         u = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
         if record:
+            u = u.astype(np.float32).astype(np.float64)   # the plant gets the drives as the kernel gives them
             inputs[k, :N_SENSORS] = y_prev[0]
             if uses_ref:
                 inputs[k, N_SENSORS] = x0[k]

@@ -55,9 +55,20 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2)
 
 
 def atomic_save_npz(path: str | os.PathLike, **arrays: Any) -> None:
-    """``numpy.savez_compressed`` to ``path`` atomically."""
+    """Write a compressed ``.npz`` (readable by ``numpy.load``) to ``path`` atomically and
+    byte-for-byte reproducibly: members in the given order with a fixed zip timestamp (numpy's own
+    ``savez_compressed`` stamps the current time, so regenerated files would always differ)."""
+    import zipfile
+
     import numpy as np
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, value in arrays.items():
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue())
     atomic_write_bytes(path, buf.getvalue())

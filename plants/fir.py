@@ -11,9 +11,10 @@ just above the current window and moves the window up by one sample, so the last
 one contiguous block of 5N rows; when the window reaches the top of the buffer the newest N-1 samples
 are copied to the bottom (once every R-N+1 steps). The outputs are then one matrix product
 (4, 5N) @ (5N, B) for shared weights, or one per-column contraction for per-row weights. The product
-is split into column chunks small enough (``_gemm_cols``) that OpenBLAS runs each on one thread:
+is split into column chunks small enough (``_chunks``) that OpenBLAS runs each on one thread:
 on a shared 2-core machine its multi-threaded path for these skinny products was 10-30x slower than
-one thread (measured; see ``bench/perf.py``). Numerics are those of the direct convolution sum (the
+one thread (measured; see ``bench/perf.py``). A single plant (B = 1) keeps a 1-D history and uses
+one matrix-vector product. Numerics are those of the direct convolution sum (the
 tests compare stepping with ``np.convolve`` per path to 1e-12).
 """
 from __future__ import annotations
@@ -29,6 +30,7 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 SHIPPED_PLANT = DATA_DIR / "fir_plant.npz"
 RING_TAPS = 6  # history buffer length in filter lengths (one block copy every 5N+1 steps)
 _OPENBLAS_SINGLE_THREAD_MNK = 4 * 65536  # OpenBLAS gemm runs one thread at or below this m*n*k
+_SIMULATE_ROWS_ELEMENTS = 1 << 20  # simulate(): batch rows per FFT block x FFT length
 
 
 class FIRPlant(Plant):
@@ -68,6 +70,9 @@ class FIRPlant(Plant):
         self._rows = RING_TAPS * n * N_INPUTS
         self._buf = np.zeros((self._rows, b), dtype=self.dtype)
         self._p = self._rows - k  # row of the newest sample; the window is _buf[_p:_p + 5N]
+        # one plant: a 1-D history and one matrix-vector product (fewer numpy calls per step)
+        self._col = self._buf[:, 0] if b == 1 else None
+        self._wt1 = (np.ascontiguousarray(self._wt if shared else self._wt[:, :, 0].T) if b == 1 else None)
 
     # -- stepping ----------------------------------------------------------------------------
     def reset(self, mask=None) -> None:
@@ -89,8 +94,16 @@ class FIRPlant(Plant):
 
     def step(self, drive_v: np.ndarray) -> np.ndarray:
         """Apply drives x0..x4 (B, 5) V for one sample; return sensors d1..d4 (B, 4) V (a new array;
-        its memory is column-major, i.e. the transpose of a (4, B) array)."""
+        for B > 1 its memory is column-major, i.e. the transpose of a (4, B) array)."""
         d = np.asarray(drive_v)
+        if self._col is not None:
+            p = self._p - N_INPUTS
+            if p < 0:
+                p = self._wrap()
+            col = self._col
+            col[p:p + N_INPUTS] = d.reshape(N_INPUTS)  # raises on a wrong size
+            self._p = p
+            return np.dot(self._wt1, col[p:p + self._k])[None]
         if d.shape != (self.batch_size, N_INPUTS):
             d = d.reshape(self.batch_size, N_INPUTS)
         p = self._p - N_INPUTS
@@ -120,13 +133,17 @@ class FIRPlant(Plant):
         n, k = self.taps, self._k
         past = self.window().reshape(b, n, N_INPUTS)[:, ::-1]  # oldest first
         full = np.concatenate([past.astype(np.float64), drive], axis=1)  # (B, N+T, 5)
-        w = self.weights if not self.shared else self.weights[None]   # (B|1, 4, 5, N)
         nfft = 1 << int(np.ceil(np.log2(n + t + n)))
-        xf = np.fft.rfft(full, n=nfft, axis=1)                        # (B, F, 5)
-        wf = np.fft.rfft(w, n=nfft, axis=-1)                          # (B|1, 4, 5, F)
-        yf = np.einsum("bfi,boif->bfo", xf, wf)
-        y = np.fft.irfft(yf, n=nfft, axis=1)[:, n:n + t]              # (B, T, 4)
-        out = np.ascontiguousarray(y, dtype=self.dtype)
+        out = np.empty((b, t, N_OUTPUTS), dtype=self.dtype)
+        wf = np.fft.rfft(self.weights, n=nfft, axis=-1) if self.shared else None   # (4, 5, F)
+        rows = max(1, _SIMULATE_ROWS_ELEMENTS // nfft)  # row blocks bound the spectra's memory
+        for r in range(0, b, rows):
+            xf = np.fft.rfft(full[r:r + rows], n=nfft, axis=1)                      # (b', F, 5)
+            if self.shared:
+                yf = np.einsum("bfi,oif->bfo", xf, wf)
+            else:
+                yf = np.einsum("bfi,boif->bfo", xf, np.fft.rfft(self.weights[r:r + rows], n=nfft, axis=-1))
+            out[r:r + rows] = np.fft.irfft(yf, n=nfft, axis=1)[:, n:n + t]
         # advance the state as if stepped: the newest N samples, newest first, at the top
         hist = full[:, -n:][:, ::-1].reshape(b, k)
         self._p = self._rows - k

@@ -57,6 +57,20 @@ def regressors(x: np.ndarray, taps: int) -> np.ndarray:
     return out
 
 
+def _least_squares(phi: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """argmin ||phi w - d||: normal equations by Cholesky (about 6x faster than an SVD on 42000 x 250),
+    falling back to ``numpy.linalg.lstsq`` when the Gram matrix is too ill-conditioned for it."""
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+    gram = phi.T @ phi
+    try:
+        if np.linalg.cond(gram) < 1e6:  # = cond(phi)^2; above it the squared conditioning costs digits
+            return cho_solve(cho_factor(gram, check_finite=False), phi.T @ d, check_finite=False)
+    except LinAlgError:
+        pass
+    return np.linalg.lstsq(phi, d, rcond=None)[0]
+
+
 def nmse(d: np.ndarray, y: np.ndarray) -> np.ndarray:
     """NMSE per column: ||d - y||^2 / ||d - mean(d)||^2 (a fraction)."""
     den = np.sum((d - d.mean(axis=0)) ** 2, axis=0)
@@ -114,9 +128,7 @@ def identify(records, taps: int = 50, method: str = "ls", mu: float | None = Non
         x = x_all[:, driven]
         d = rec.outputs
         if method == "ls":
-            phi = regressors(x[:n_est], taps)
-            w, *_ = np.linalg.lstsq(phi, d[:n_est], rcond=None)
-            w = w.T
+            w = _least_squares(regressors(x[:n_est], taps), d[:n_est]).T
         else:
             w = _lms(x[:n_est], d[:n_est], taps, mu, epochs, normalised=(method == "nlms"))
         w = w.reshape(N_OUTPUTS, len(driven), taps)

@@ -80,9 +80,21 @@ def make_plant(name: str, batch_size: int = 1, seed: int = 0, dtype=np.float64) 
     raise AssertionError(kind)
 
 
-def design_model_weights(name: str = "fir") -> np.ndarray:
-    """FIR taps (4, 5, N) of a design model given to model-based controllers (default: ``fir``)."""
+def design_model_weights(name: str = "fir", taps: int = 50) -> np.ndarray:
+    """FIR taps (4, 5, N) of a design model given to model-based controllers (default: ``fir``).
+
+    FIR plants give their own taps; other linear plants (``ode``, ``ode-corrected``) give their
+    impulse responses truncated to ``taps`` samples (what an FIR-based design can be handed of them).
+    The rig is not a model: it is refused."""
     plant = make_plant(name)
-    if not hasattr(plant, "weights") or plant.weights.ndim != 3:
-        raise BadInput(f"design model {name!r} is not a single FIR plant")
-    return plant.weights
+    if hasattr(plant, "weights"):
+        if plant.weights.ndim != 3:
+            raise BadInput(f"design model {name!r} is a family of plants, not one model")
+        return plant.weights
+    if not plant.linear:
+        raise BadInput(f"design model {name!r} is not a linear model (the rig is the hardware stand-in)")
+    plant = make_plant(name, batch_size=5)
+    impulse = np.zeros((5, taps, 5))
+    impulse[np.arange(5), 0, np.arange(5)] = 1.0
+    y = plant.simulate(impulse)            # (5 inputs, taps, 4 outputs)
+    return np.transpose(y, (2, 0, 1)).copy()  # (4, 5, taps)

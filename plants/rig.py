@@ -10,7 +10,8 @@ every model a controller is trained on:
 - five electrodynamic drives (exciter + four actuators at the isolators), 12.3 N/V, each with coil
   dynamics: a first-order force lag of time constant ``coil_tau_s``;
 - one sample of loop latency: the drives commanded at sample n act during sample n+1;
-- isolators that harden at large amplitude: restoring force k (w + beta w^3);
+- isolators that harden at large amplitude: restoring force k w (1 + beta w^2 / (1 + beta w^2 / h)),
+  cubic at moderate amplitude, the added stiffness saturating at h k (a rubber mount against its stop);
 - accelerometers above the isolators, 1 mV = 0.1 m/s^2, white noise and 16-bit quantisation.
 
 The linear part is discretised exactly (zero-order hold, python-control ``c2d``) at 1 kHz; the cubic
@@ -51,6 +52,7 @@ class RigParameters:
     isolator_k_npm: float = 40_000.0
     isolator_c_nspm: float = 60.0
     isolator_beta_per_m2: float = 4.0e5   # k*beta*w^3: +40 % stiffness at w = 1 mm
+    isolator_hardening_max: float = 3.0   # the hardening saturates: stiffness at most (1 + max) k
     # flexible bending modes: frequency (Hz), damping ratio, modal mass (kg), and mode shape at
     # points 1..4 and at the exciter (unit-free, the modal displacement seen there)
     flex_freq_hz: tuple = (38.0, 54.3, 91.0, 137.0)
@@ -187,6 +189,11 @@ class RigPlant(Plant):
         self._chunk_rows = max(1, (4 * 65536) // (self._z.shape[1] * self._n))
         self.manual_seed(seed)
 
+    def _hardening(self, w: np.ndarray) -> np.ndarray:
+        """Extra isolator force (N) at displacements w (m): -k w bw2 / (1 + bw2 / h), bw2 = beta w^2."""
+        bw2 = self.params.isolator_beta_per_m2 * w * w
+        return -self.params.isolator_k_npm * w * bw2 / (1.0 + bw2 / self.params.isolator_hardening_max)
+
     def manual_seed(self, seed: int) -> None:
         self._rng = np.random.default_rng(int(seed))
         self._noise = np.empty((0, self.batch_size, 4))
@@ -237,11 +244,9 @@ class RigPlant(Plant):
             pending[:, -1] = drive_v
         else:
             z[:, n:n + 5] = drive_v
-        w = z[:, :n] @ self._dispt
-        z[:, n + 5:] = -self._kbeta * w * w * w
+        z[:, n + 5:] = self._hardening(z[:, :n] @ self._dispt)
         z[:, :n] = z @ self._g
-        w = z[:, :n] @ self._dispt
-        y = z[:, :n] @ self._ct + (-self._kbeta * w * w * w) @ self._dnl
+        y = z[:, :n] @ self._ct + self._hardening(z[:, :n] @ self._dispt) @ self._dnl
         if noise is not None:
             y += noise
         if p.quantise:  # = np.clip(np.round(y / lsb) * lsb, -range, range - lsb), without the wrappers

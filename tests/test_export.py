@@ -75,11 +75,14 @@ def test_small_actor_equals_pytorch_at_O0_O2_and_native(small):
 
 
 def test_paper_sized_actor_equals_pytorch(work):
+    """The paper-sized network, -O2 build only (the small actor covers -O0, -O3 and the sanitizers)."""
     out = work / "paper"
     manifest = dexport.export_controller(str(actor_file(work, (200, 200, 200), 2, "paper")), out)
     assert manifest["weights_bytes"] == 485_616 and manifest["macs_per_step"] == 120_800
-    errs = errors_reported(make(out, "test").stdout)
-    assert len(errs) == 3 and max(errs) <= TOL_V
+    make(out, "build/test_O2")
+    run = subprocess.run([str(out / "build" / "test_O2"), "O2"], capture_output=True, text=True, timeout=300)
+    errs = errors_reported(run.stdout)
+    assert run.returncode == 0 and len(errs) == 1 and errs[0] <= TOL_V, run.stdout + run.stderr
 
 
 def test_sanitizer_build_passes(small, tmp_path):
@@ -233,3 +236,62 @@ def test_unstable_or_misshaped_linear_controllers_are_refused(tmp_path):
     with pytest.raises(BadInput, match="shape"):
         export_fir_bank(np.ones((3, 1, 8)), tmp_path / "x", "bad", np.zeros((1000, 5)), v)
     assert not (tmp_path / "x").exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# the linear controllers of the suite, exported end to end
+
+@pytest.fixture(scope="module")
+def linear_exports(work):
+    """fxlms, fxlms-fb (adapted 2 s on fir/sim1, then frozen; the CLI adapts 10 s) and lqg, each with
+    10,000 closed-loop steps of the frozen Python controller as test vectors."""
+    out = {}
+    for name in dexport.LINEAR_CONTROLLERS:
+        out[name] = (work / name, dexport.export_linear(name, work / name, adapt_s=2.0))
+    return out
+
+
+@pytest.mark.parametrize("name", ["fxlms", "fxlms-fb", "lqg"])
+def test_linear_controller_kernel_equals_the_frozen_python_controller(linear_exports, name):
+    folder, manifest = linear_exports[name]
+    assert manifest["vector_steps"] == 10_000 and manifest["replay"] == "closed-loop"
+    assert manifest["vector_drive_rms_v"] > 1e-2             # the controller is really driving
+    assert manifest["uses_reference"] is (name == "fxlms")   # only the feed-forward one reads x0
+    proc = make(folder, "test")
+    errs = errors_reported(proc.stdout)
+    assert len(errs) == 3 and max(errs) <= TOL_V, proc.stdout
+    assert proc.stdout.count("checks=passed") == 3 and "replay=closed-loop" in proc.stdout
+
+
+def test_linear_kernel_bench_prints_the_contract_line(linear_exports):
+    folder, manifest = linear_exports["lqg"]
+    assert manifest["kind"] == "state_space" and manifest["drive_history_features"] == 8
+    out = make(folder, "bench", "HOT_STEPS=2000", "LOOP_STEPS=100").stdout
+    line = re.search(r"^median_us=(\S+) p99_us=(\S+) max_us=(\S+) naive_median_us=(\S+)$", out, re.M)
+    assert line, out
+    median, p99, worst, naive = map(float, line.groups())
+    assert 0 < median <= p99 <= worst and naive > 0
+
+
+def test_closed_loop_replay_catches_a_wrong_drive(linear_exports, tmp_path):
+    """The closed-loop replay still fails a kernel whose drives differ: corrupt one expected drive."""
+    folder, _ = linear_exports["fxlms-fb"]
+    bad = tmp_path / "bad"
+    shutil.copytree(folder, bad, ignore=shutil.ignore_patterns("build"))
+    text = (bad / "avc_vectors.c").read_text()
+    head, rows = text.split("const float avc_vec_out", 1)
+    hit = list(re.finditer(r"\{(-?0x[0-9a-f.]+p[-+]\d+f)", rows))[5000]   # step 5000, actuator 1
+    value = float.fromhex(hit.group(1)[:-1]) + 3e-5
+    rows = rows[:hit.start(1)] + float(np.float32(value)).hex() + "f" + rows[hit.end(1):]
+    (bad / "avc_vectors.c").write_text(head + "const float avc_vec_out" + rows)
+    make(bad, "build/test_O2")
+    run = subprocess.run([str(bad / "build" / "test_O2")], capture_output=True, text=True)
+    assert run.returncode != 0 and "checks=FAILED" in run.stdout, run.stdout
+
+
+def test_linear_controller_names_pass_the_cli_check_and_unknown_ones_do_not(tmp_path):
+    for name in dexport.LINEAR_CONTROLLERS:
+        dexport.check_controller(name)          # no "not wired yet"
+        assert name in dexport.EXPORTABLE
+    assert run_cli("export", "lqr", "--out", str(tmp_path / "o")) == 2   # full-state: not deployable
+    assert not (tmp_path / "o").exists()

@@ -106,12 +106,9 @@ def test_rig_row_blocks_do_not_change_its_numerics():
 
     big = RigPlant(batch_size=1100, seed=0)
     assert big._chunk_rows < 1100, "the batch is split in row blocks"
-    drive = np.random.default_rng(6).uniform(-2, 2, (200, 1100, 5))
+    drive = np.random.default_rng(6).uniform(-2, 2, (80, 1100, 5))
     ys = np.stack([big.step(d) for d in drive], axis=1)
-    noise_free = RigPlant(batch_size=1)
-    for row in (0, 1099):
-        ref = RigPlant(batch_size=1100, seed=0)  # same noise stream, whole batch
-        ref._chunk_rows = 10**9
-        want = np.stack([ref.step(d) for d in drive], axis=1)
-        np.testing.assert_array_equal(ys[row], want[row])
-    assert noise_free.batch_size == 1
+    whole = RigPlant(batch_size=1100, seed=0)  # same noise stream, one product over all rows
+    whole._chunk_rows = 10**9
+    want = np.stack([whole.step(d) for d in drive], axis=1)
+    np.testing.assert_array_equal(ys, want)

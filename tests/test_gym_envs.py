@@ -17,6 +17,13 @@ REPO = Path(__file__).resolve().parents[1]
 IDS = ["avcbench/FIR-v0", "avcbench/ODE-v0", "avcbench/Rig-v0", "avcbench/Perturbed-v0"]
 
 
+def test_import_plants_runs_the_package_init():
+    assert getattr(plants, "__file__", None), (
+        "`plants` was imported as a namespace package, so its __init__ (the gymnasium registration) never ran: "
+        "the editable install predates plants/__init__.py; reinstall with `pip install -e .`")
+    assert set(IDS) <= set(gym.registry)
+
+
 @pytest.mark.parametrize("env_id", IDS)
 def test_gymnasium_env_checker_passes(env_id):
     env = gym.make(env_id, episode_steps=64).unwrapped

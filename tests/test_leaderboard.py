@@ -217,3 +217,19 @@ def test_the_fraction_of_the_bound_is_the_rows_rms_reduction_over_the_bounds_on_
     assert doc["results"]["mine"]["fir"]["sim1"]["bound_fraction"] == pytest.approx(35.0 / 70.0)
     assert doc["results"]["bound"]["fir"]["sim1"]["bound_fraction"] == 1.0
     assert doc["groups"]["mine"]["fir"]["sim1"]["n"] == 2
+
+
+def test_an_unbounded_loop_is_counted_not_averaged(board):
+    blown = _record("mine", "fir", "sim1", 1, -40000.0, 100.0)
+    blown["result"]["stable"] = False
+    records = [_record("mine", "fir", "sim1", 0, 40.0, 50.0), blown, _record("gone", "fir", "sim1", 0, -9e4, 100.0)]
+    records[2]["result"]["stable"] = False
+    doc = build_results(records, board["suite"], "cmd", "abc")
+    row = doc["results"]["mine"]["fir"]["sim1"]
+    assert row["n"] == 2 and row["unstable"] == 1 and row["mean_rms_pct"] == 40.0
+    assert doc["results"]["gone"]["fir"]["sim1"]["mean_rms_pct"] is None
+    from bench.leaderboard import _table
+
+    table = _table(doc, ["mine", "gone"], "fir", "sim1")
+    assert "`mine` (unbounded in 1 of 2) | 40.0" in table
+    assert "`gone` (unbounded in 1 of 1) | unbounded" in table

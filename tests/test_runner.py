@@ -205,3 +205,53 @@ def test_rerun_without_the_recording_module_is_refused_before_anything_runs(tmp_
     with pytest.raises(BadInput, match="--rerun needs bench.recording"):
         run_suite(s, tmp_path / "out", jobs=1, rerun_dir=tmp_path / "rrd", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_controllers_cache_key_follows_its_own_agents_modules_only():
+    from bench.runner import ROOT, _module_file, agents_closure
+    from bench.suite import ControllerSpec
+
+    rel = lambda files: {str(p.relative_to(ROOT)) for p in files}  # noqa: E731
+    none = rel(agents_closure([_module_file("agents.base")]))
+    template = rel(agents_closure([_module_file("agents.template")]))
+    assert {"agents/base.py", "agents/registry.py"} <= none
+    assert "agents/template.py" in template and "agents/template.py" not in none
+    assert controller_code_version(ControllerSpec("none", "none")) != controller_code_version(
+        ControllerSpec("template-test", "template-test"))
+
+
+def test_a_train_controller_is_retrained_once_per_training_seed_and_evaluated_from_its_checkpoint(tmp_path, monkeypatch):
+    """The training step is faked (a seeded random actor) so that the test is fast; the real one runs
+    ``avcbench train AGENT --plant P --steps N --seed S --out CKPT``."""
+    import torch
+
+    import bench.runner as runner
+    from agents.mlp import ActorMLP, save_actor
+
+    jobs = []
+
+    def fake_train(job):
+        jobs.append(job)
+        torch.manual_seed(job["seed"])
+        save_actor(job["out"], ActorMLP(hidden=(8,), action_scale_v=0.05), job["train"]["agent"], {"fake": True})
+        return {"ok": True, "wall_s": 0.0}
+
+    monkeypatch.setattr(runner, "train_job", fake_train)
+    monkeypatch.setattr(runner, "training_status", lambda: None)
+    p = tmp_path / "t.yaml"
+    p.write_text(textwrap.dedent("""
+        evaluation: {seconds: 0.5, warmup: 0.2}
+        define:
+          mine: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0, 1]}}
+        grids:
+          - {controllers: [mine], plants: [fir], scenarios: [sim1]}
+        """))
+    monkeypatch.setattr("bench.suite.training_status", lambda: None)
+    s = load_suite(p)
+    run = run_suite(s, tmp_path / "out", jobs=1, progress=False)
+    assert [j["seed"] for j in jobs] == [0, 1] and {j["train"]["steps"] for j in jobs} == {10}
+    assert run.count("ok") == 2 and {r["cell"]["train_seed"] for r in run.records} == {0, 1}
+    a, b = (r["result"]["rms"]["controlled"] for r in run.records)
+    assert a != b                                   # two trainings, two different policies
+    again = run_suite(s, tmp_path / "out", jobs=1, progress=False)
+    assert len(jobs) == 2 and again.ran == 0        # checkpoints and cells both cached

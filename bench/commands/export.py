@@ -23,7 +23,8 @@ DEFAULT_RESULTS = Path("leaderboard") / "results.json"
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the test plant and exciter.")
 @click.option("--json", "as_json", is_flag=True, help="Print the manifest as one JSON document.")
 def command(controller, out_dir, top, results_path, prefix, steps, seed, as_json):
-    """Export CONTROLLER (ddpg, td3, sac, ppo, ddpg-dr, td3-dr or an actor file) as a 1 kHz C99 kernel;
+    """Export CONTROLLER (ddpg, td3, sac, ppo, ddpg-dr, td3-dr, an actor file, or the linear fxlms,
+    fxlms-fb, lqg: designed on fir, adapted 10 s on fir/sim1 and frozen) as a 1 kHz C99 kernel;
     then `make -C DIR test bench` checks it against PyTorch and times it."""
     import torch
 
@@ -38,7 +39,7 @@ def command(controller, out_dir, top, results_path, prefix, steps, seed, as_json
         info(f"--top: {controller} leads {results_path} (worst-case PSD-peak reduction, rig, sim1)")
     if not controller:
         raise BadInput("missing CONTROLLER (or --top)")
-    dexport.resolve_actor_path(controller)  # refuse an unknown name before any progress message
+    dexport.check_controller(controller)  # refuse an unknown name before any progress message
     info(f"recording {steps} closed-loop steps of {controller} and generating C sources ...")
     manifest = export_controller(controller, out_dir, prefix=prefix, steps=steps, seed=seed)
     if as_json:

@@ -51,5 +51,11 @@ leaderboard:
 # Scores the shipped controllers must keep (checked by `avcbench bench ci --check`); a deliberate
 # change of a controller that lowers one must lower its floor in the same commit.
 floors:
-  - {controller: fxlms, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 60}
-  - {controller: fxlms, plant: fir, scenario: exp2, metric: worst_peak_pct, min: 60}
+  # measured 2026-12-13 with 10 s records (leaderboard/results.json): fxlms 94.3 / 88.6, lqr 96.3, lqg 95.3,
+  # fxlms-fb 53.9 (worst PSD-peak reduction, %), bound 100.0 (mean RMS reduction, %); floors ~10 points below
+  - {controller: fxlms, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
+  - {controller: fxlms, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 75}
+  - {controller: fxlms-fb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 40}
+  - {controller: lqr, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
+  - {controller: lqg, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
+  - {controller: bound, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 95}
