@@ -15,17 +15,53 @@ beat in mean square, up to the filter length ``taps`` and the design record.
 On a nonlinear plant (``rig``) the responses are the rig's own (superposition of its responses
 at the scenario's amplitude, a best linear model), and ``info()`` says so.
 
-Options: ``taps`` (64), ``design_seconds`` (20 s), ``ridge`` (1e-9, relative).
+Actuator limit. Where cancelling the tones would need drives beyond +-2 V (weak members of the
+perturbed family), the unconstrained solution would be clipped in the loop and fail badly. The bound then
+raises the ridge (an effort penalty) by bisection on its logarithm until the design record's peak drive
+is ``drive_margin`` x 2 V. The result is the least-squares optimum of that effort-penalised family: the
+best this controller class can do within the limit. It is not a proven floor under a peak constraint,
+and ``info()["limited_rows"]`` says which rows needed it.
+
+Options: ``taps`` (64), ``design_seconds`` (20 s), ``ridge`` (1e-9, relative), ``drive_margin`` (0.95).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from agents.base import Controller, DesignContext
+from agents.base import DRIVE_LIMIT_V, Controller, DesignContext
 from agents.fxlms import fir_reference_state_space
-from agents.linear_models import History, parse_options, plant_responses, require, wiener_feedforward
+from agents.linear_models import History, parse_options, plant_responses, require, wiener_normal_equations, wiener_solve
 
-BOUND_DEFAULTS = {"taps": 64, "design_seconds": 20.0, "ridge": 1e-9}
+BOUND_DEFAULTS = {"taps": 64, "design_seconds": 20.0, "ridge": 1e-9, "drive_margin": 0.95}
+
+
+def _peak_drive(w: np.ndarray, x0: np.ndarray, start: int) -> float:
+    """max |u| over the design record (after ``start``) of u_a = w[:, a] * x0; w (taps, 4), x0 (T,)."""
+    from scipy.signal import lfilter
+
+    return float(max(np.abs(lfilter(w[:, a], [1.0], x0)[start:]).max() for a in range(w.shape[1])))
+
+
+def limited_wiener(d, resp, x0, taps: int, start: int, ridge: float, limit_v: float):
+    """Wiener filters (taps, 4) whose design peak drive is at most ``limit_v``: the given ridge if that
+    suffices, else the smallest ridge (bisection on log10, 40 steps) that does. Returns (w, ms, ridge)."""
+    eqs = wiener_normal_equations(d[..., None], resp, taps, start)
+    w, ms = wiener_solve(*eqs, ridge)
+    w = w.reshape(taps, 4)
+    if _peak_drive(w, x0[0], start) <= limit_v:
+        return w, float(ms[0]), ridge
+    lo, hi = np.log10(max(ridge, 1e-12)), 6.0
+    best = None
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        wm, msm = wiener_solve(*eqs, 10.0 ** mid)
+        wm = wm.reshape(taps, 4)
+        if _peak_drive(wm, x0[0], start) <= limit_v:
+            hi, best = mid, (wm, float(msm[0]), 10.0 ** mid)
+        else:
+            lo = mid
+    require(best is not None, "bound: no ridge keeps the design drives within the limit")
+    return best
 
 
 class Bound(Controller):
@@ -44,6 +80,7 @@ class Bound(Controller):
         require(opts["taps"] >= 1, f"bound: option taps must be >= 1, got {opts['taps']}")
         require(opts["design_seconds"] > 0, "bound: option design_seconds must be > 0")
         require(opts["ridge"] >= 0, "bound: option ridge must be >= 0")
+        require(0 < opts["drive_margin"] <= 1, "bound: option drive_margin must lie in (0, 1]")
         self.options = opts
         taps = opts["taps"]
         scen = make_scenario(ctx.scenario, ctx.fs_hz)
@@ -55,12 +92,17 @@ class Bound(Controller):
             "superposition of the nonlinear plant's responses at the scenario amplitude (best linear model)"
         # skip the start-up transient: two FIR lengths, or one second for state-space plants
         start = min(n // 2, taps + (2 * plant.taps if hasattr(plant, "taps") else int(ctx.fs_hz)))
-        filters, resid = [], []
+        filters, resid, self.limited_rows = [], [], []
         rows = range(plant.batch_size) if per_row else [0]
+        limit_v = opts["drive_margin"] * DRIVE_LIMIT_V
         for r in rows:
             one = FIRPlant(plant.weights[r], batch_size=1) if per_row else make_plant(ctx.plant, 1, ctx.seed)
-            d, resp = plant_responses(one, x0)
-            w, ms = wiener_feedforward(d, resp, taps, start=start, ridge=opts["ridge"])
+            # each member is designed on its own row's exciter realisation (evaluation row r: seed + r)
+            x0_r = scen.drive(n, ctx.fs_hz, seed=ctx.seed + r, batch=1) if per_row else x0
+            d, resp = plant_responses(one, x0_r)
+            w, ms, used = limited_wiener(d, resp, x0_r, taps, start, opts["ridge"], limit_v)
+            if used != opts["ridge"]:
+                self.limited_rows.append(int(r))
             filters.append(w)
             resid.append(ms)
         self._w = np.stack(filters)                     # (R, taps, 4)
@@ -84,7 +126,8 @@ class Bound(Controller):
         return {"design": "causal multichannel Wiener (least squares on the true plant)",
                 "linear_model": self.linear_model, "taps": self.taps,
                 "design_residual_ms_v2": self.design_residual_ms_v2[:8],
-                "design_disturbance_ms_v2": self.design_disturbance_ms_v2}
+                "design_disturbance_ms_v2": self.design_disturbance_ms_v2,
+                "limited_rows": self.limited_rows[:16]}
 
     def frozen_filters(self) -> np.ndarray:
         """(B, 4 actuators, taps): u_a(n) = sum_k f[a, k] x0(n - k)."""

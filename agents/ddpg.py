@@ -31,11 +31,11 @@ class DDPGConfig(C.OffPolicyConfig):
 
 
 # -- builders -----------------------------------------------------------------------------------
-def make_agent(cfg: DDPGConfig) -> dict:
+def make_agent(cfg: DDPGConfig, init_state: dict | None = None) -> dict:
     """Actor (ActorMLP), critic, DDPGLoss with its TD(0) estimator, SoftUpdate and optimizers."""
     from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-    actor = C.make_actor(cfg)
+    actor = C.make_actor(cfg, init_state)
     critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
     actor_m = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
     critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
@@ -50,7 +50,8 @@ def make_agent(cfg: DDPGConfig) -> dict:
 
 def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
     C.seed_everything(cfg.seed, cfg.threads)
-    a = make_agent(cfg)
+    init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
+    a = make_agent(cfg, init_state)
     noise = C.BandNoise(cfg.num_envs, cfg.explore_sigma_init_v, cfg.explore_sigma_end_v,
                         cfg.explore_anneal_steps // cfg.num_envs, cfg.explore_band_hz, seed=cfg.seed,
                         white_v=cfg.explore_white_v)
@@ -76,6 +77,6 @@ def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_value"].detach())}
 
-    parts = {"actor": actor, "behaviour": behaviour, "noise": noise,
+    parts = {"pre_wall_s": pre_wall_s, "provenance": prov_extra, "actor": actor, "behaviour": behaviour, "noise": noise,
              "modules": {"loss": loss, "opt_actor": a["opt_actor"], "opt_critic": a["opt_critic"]}}
     return C.run_off_policy(AGENT, cfg, parts, update, out, resume=resume, progress=progress, log=log, rerun=rerun)

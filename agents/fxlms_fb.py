@@ -9,6 +9,17 @@ filters therefore learn to *predict* the disturbance one sample ahead and cancel
 u(n) = sum_k sum_i w[k, i, :] d^_i(n-1-k). With a perfect model the loop is exactly the
 feed-forward problem on d^; with a mismatched model (``rig``) it is a feedback loop whose
 stability the divergence guard watches.
+
+Reference whitening (option ``whiten`` = order p > 0). NLMS converges each tone's mode at a rate
+proportional to that tone's share of the reference power, so a weak tone (sim1's 55 Hz, 0.12 V next
+to 0.40 and 0.36 V) converges several times slower than the strong ones, and a larger step size
+destabilises the strong ones first. With whitening the controller first listens for
+``whiten_seconds`` (no control), estimates the autocorrelation of d^ (per batch row, all reference
+channels pooled), and designs the order-p prediction-error filter h = [1, -a] (Levinson,
+``scipy.linalg.solve_toeplitz``; ``whiten_ridge`` adds that fraction of the power as a white floor,
+which bounds the notch depth). The FxLMS reference is then h * d^, whose tones have nearly equal power,
+so all of them converge at the same rate. It uses the sensors only. A frozen controller's filters
+are W * h (``effective_imc``).
 """
 from __future__ import annotations
 
@@ -18,7 +29,8 @@ from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller, Desig
 from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
 from agents.linear_models import History
 
-FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.01, taps=16, leakage=0.0, reference="all")
+FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.01, taps=16, leakage=0.0, reference="all",
+                   whiten=0, whiten_seconds=1.0, whiten_ridge=0.01)
 REFERENCES = ("all", "sum", "d1", "d2", "d3", "d4")
 
 
@@ -28,8 +40,10 @@ class FeedbackFxLMS(Controller):
     Given: ``ctx.model``'s secondary paths only (or ``secondary_path`` (4, 4, N)). Options as
     ``fxlms`` with defaults ``mu`` 0.01, ``taps`` 16 (per reference channel), ``leakage`` 0,
     ``reference`` ("all": the four d^ channels; "sum": their mean; "d1".."d4": one of them),
-    ``normalised`` True, ``eps`` 1e-6 V^2, ``coef_limit`` 1e3, ``error_limit_v`` 20 V.
-    ``info()``: {"diverged", "diverged_rows", "adapting", "max_abs_coef"}."""
+    ``normalised`` True, ``eps`` 1e-6 V^2, ``coef_limit`` 1e3, ``error_limit_v`` 20 V, ``whiten``
+    (0: off; p > 0: whiten the reference by an order-p prediction-error filter designed after
+    ``whiten_seconds`` (1 s) of listening, white floor ``whiten_ridge`` (0.01); see the module docstring).
+    ``info()``: {"diverged", "diverged_rows", "adapting", "max_abs_coef", "whitened"}."""
 
     name = "fxlms-fb"
     uses_reference = False
@@ -45,6 +59,12 @@ class FeedbackFxLMS(Controller):
                          if ref == "sum" else np.eye(N_SENSORS)[:, [int(ref[1]) - 1]])   # (4, n_ref)
         self.options, self.core = _core_from_ctx(self.name, ctx, FB_DEFAULTS, secondary_path,
                                                  n_ref=self._ref_mix.shape[1])
+        o = self.options
+        require(o["whiten"] >= 0 and o["whiten_seconds"] > 0 and o["whiten_ridge"] > 0,
+                f"{self.name}: options whiten >= 0, whiten_seconds > 0 and whiten_ridge > 0 required")
+        self.whiten_order = int(o["whiten"])
+        self.whiten_steps = max(1, int(round(o["whiten_seconds"] * ctx.fs_hz)))
+        self.h_white = None          # (B or 1, p + 1) prediction-error filters, once designed
         s = self.core.s_hat                                           # (4j, 4a, N)
         self.n_sec = s.shape[2]
         # s_model[(m, a), j] = s[j, a, m]: y^_u(n) = u-window (B, N*4) @ s_model
@@ -54,6 +74,39 @@ class FeedbackFxLMS(Controller):
     def reset(self, batch_size: int) -> None:
         self.core.reset(batch_size)
         self.u_hist = History(batch_size, self.n_sec, (N_ACTUATORS,))
+        if self.whiten_order:
+            n_ref = self._ref_mix.shape[1]
+            self.d_hist = History(batch_size, self.whiten_order + 1, (n_ref,))
+            if self.core.w_frozen is None:           # adapting: listen and design again
+                self.h_white = None
+            elif self.h_white is not None and self.h_white.shape[0] != batch_size:
+                self.h_white = np.ascontiguousarray(np.broadcast_to(self.h_white[:1], (batch_size, self.whiten_order + 1)))
+            self.acf = np.zeros((batch_size, self.whiten_order + 1))
+            self.listened = 0
+
+    def _design_whitener(self) -> None:
+        from scipy.linalg import solve_toeplitz
+
+        p = self.whiten_order
+        h = np.empty((self.acf.shape[0], p + 1))
+        for row, r in enumerate(self.acf / max(self.listened, 1)):
+            r = r.copy()
+            r[0] = r[0] * (1.0 + self.options["whiten_ridge"]) + 1e-300
+            h[row, 0] = 1.0
+            h[row, 1:] = -solve_toeplitz(r[:p], r[1:p + 1])
+        self.h_white = h
+        self.core.steps = 0          # wait for full filtered-reference windows before adapting
+
+    def _whiten(self, ref: np.ndarray) -> np.ndarray:
+        self.d_hist.push(ref)
+        win = self.d_hist.window()                                       # (B, p + 1, n_ref)
+        if self.h_white is None:
+            self.acf += np.einsum("bi,bki->bk", win[:, 0], win)
+            self.listened += 1
+            if self.listened >= self.whiten_steps:
+                self._design_whitener()
+            return np.zeros_like(ref)
+        return np.einsum("bk,bki->bi", self.h_white, win)
 
     def freeze(self, frozen: bool = True) -> None:
         """Stop (or resume) adapting; frozen filters survive ``reset`` (see ``FxLMSCore.freeze``)."""
@@ -68,7 +121,10 @@ class FeedbackFxLMS(Controller):
         y = np.asarray(sensors_v, dtype=np.float64)
         self.core.adapt(y)
         d_hat = self.disturbance_estimate(y)
-        self.core.push_reference(d_hat if self.reference == "all" else d_hat @ self._ref_mix)
+        ref = d_hat if self.reference == "all" else d_hat @ self._ref_mix
+        if self.whiten_order:
+            ref = self._whiten(ref)
+        self.core.push_reference(ref)
         u = self.core.output()
         self.u_hist.push(np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V))
         return u
@@ -77,7 +133,7 @@ class FeedbackFxLMS(Controller):
         c = self.core
         return {"diverged": bool(c.diverged.any()), "diverged_rows": int(c.diverged.sum()),
                 "adapting": bool(c.adapting), "max_abs_coef": float(c.max_abs_coef),
-                "options": dict(self.options)}
+                "whitened": self.h_white is not None, "options": dict(self.options)}
 
     def frozen_filters(self) -> np.ndarray:
         """Control filters (B, 4 actuators, 4 reference channels, taps):
@@ -93,6 +149,12 @@ class FeedbackFxLMS(Controller):
         from agents.fxlms import fold_prefilter
 
         f = self.frozen_filters()[row]                                   # (4c, n_ref, L)
+        if self.whiten_order:
+            from agents.linear_models import require
+
+            require(self.h_white is not None, f"{self.name}: the whitening filter is not designed yet")
+            h = self.h_white[row if self.h_white.shape[0] > 1 else 0]
+            f = np.stack([[np.convolve(f[c, i], h) for i in range(f.shape[1])] for c in range(f.shape[0])])
         f = np.einsum("cik,ji->cjk", f, self._ref_mix)                   # on the four d^ channels
         return fold_prefilter(f, self.core.pre), self.core.s_hat.copy()
 

@@ -165,20 +165,10 @@ def plant_responses(plant, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d, r
 
 
-def wiener_feedforward(d: np.ndarray, r: np.ndarray, taps: int, start: int = 0,
-                       ridge: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
-    """Multichannel causal Wiener filters by least squares.
-
-    Minimise sum_{n >= start} ||d(n) + sum_a sum_k w[k, a] r[n - k, a, :]||^2 over the FIR filters
-    w (taps, 4 actuators) that map the reference to the drives, u_a(n) = sum_k w[k, a] x0(n - k).
-    d: (B, T, 4) primary disturbance, or (B, T, 4, C) for C problems sharing the same references;
-    r: (B, T, 4, 4) filtered references (``plant_responses``); the B records are pooled. ``ridge``
-    is relative to the mean diagonal of the normal matrix.
-    Returns (w (taps, 4) [or (taps, 4, C)], the least-squares mean-square residual per sample and
-    sensor, V^2 [per problem])."""
-    multi = d.ndim == 4
-    dm = d if multi else d[..., None]
-    nb, t, _, nc = dm.shape
+def wiener_normal_equations(d: np.ndarray, r: np.ndarray, taps: int, start: int = 0):
+    """The normal equations of ``wiener_feedforward``'s least-squares problem, accumulated over the
+    records: (G (m, m), H (m, C), dd (C,), count) with m = taps * 4, for d (B, T, 4, C) and r as there."""
+    nb, t, _, nc = d.shape
     m = taps * N_ACTUATORS
     g = np.zeros((m, m))
     h = np.zeros((m, nc))
@@ -192,15 +182,39 @@ def wiener_feedforward(d: np.ndarray, r: np.ndarray, taps: int, start: int = 0,
             # lag[n, k, a, j] = r[n - k, a, j]
             lag = np.stack([pad[s0 + taps - 1 - k:s1 + taps - 1 - k] for k in range(taps)], axis=1)
             phi = np.moveaxis(lag, 3, 1).reshape(-1, m)   # rows (n, j), columns (k, a)
-            target = dm[row, s0:s1].reshape(-1, nc)
+            target = d[row, s0:s1].reshape(-1, nc)
             g += phi.T @ phi
             h += phi.T @ target
             dd += np.einsum("ic,ic->c", target, target)
             count += target.shape[0]
+    return g, h, dd, count
+
+
+def wiener_solve(g: np.ndarray, h: np.ndarray, dd: np.ndarray, count: int, ridge: float):
+    """Solve the normal equations with a ridge ``ridge`` (relative to the mean diagonal of G):
+    (w (m, C), mean-square residual per sample and sensor (C,), V^2)."""
+    m = g.shape[0]
     lam = ridge * max(np.trace(g) / m, 1e-300)
     w = -np.linalg.solve(g + lam * np.eye(m), h)                       # (m, C)
     resid = dd + 2 * np.einsum("mc,mc->c", h, w) + np.einsum("mc,mn,nc->c", w, g, w)
-    resid = np.maximum(resid, 0.0) / max(count, 1)
+    return w, np.maximum(resid, 0.0) / max(count, 1)
+
+
+def wiener_feedforward(d: np.ndarray, r: np.ndarray, taps: int, start: int = 0,
+                       ridge: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Multichannel causal Wiener filters by least squares.
+
+    Minimise sum_{n >= start} ||d(n) + sum_a sum_k w[k, a] r[n - k, a, :]||^2 over the FIR filters
+    w (taps, 4 actuators) that map the reference to the drives, u_a(n) = sum_k w[k, a] x0(n - k).
+    d: (B, T, 4) primary disturbance, or (B, T, 4, C) for C problems sharing the same references;
+    r: (B, T, 4, 4) filtered references (``plant_responses``); the B records are pooled. ``ridge``
+    is relative to the mean diagonal of the normal matrix.
+    Returns (w (taps, 4) [or (taps, 4, C)], the least-squares mean-square residual per sample and
+    sensor, V^2 [per problem])."""
+    multi = d.ndim == 4
+    dm = d if multi else d[..., None]
+    nc = dm.shape[3]
+    w, resid = wiener_solve(*wiener_normal_equations(dm, r, taps, start), ridge)
     w = w.reshape(taps, N_ACTUATORS, nc)
     return (w, resid) if multi else (w[..., 0], float(resid[0]))
 

@@ -122,6 +122,30 @@ class OffPolicyConfig(CommonConfig):
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
     explore_white_v: float = 0.002
     """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
+    bc_teacher: str = ""
+    """Variant switch. "" (default): pure RL from a near-zero actor. A controller name (e.g. "lqg",
+    "fxlms-fb", built by ``agents.registry.make_controller`` on the ``fir`` model): the actor is first
+    warm-started by behaviour cloning from that controller's actions on ``plant`` under ``scenario``
+    (``behaviour_clone``), then fine-tuned by the RL agent. The provenance records the variant."""
+    bc_rows: int = 32
+    """Behaviour cloning: plant rows (exciter realisations) per data round."""
+    bc_steps: int = 4000
+    """Behaviour cloning: samples per row per data round (4 s at 1 kHz)."""
+    bc_epochs: int = 10
+    """Behaviour cloning: passes over the data after each round."""
+    bc_dagger_rounds: int = 0
+    """Behaviour cloning: extra DAgger rounds (the student drives half the rows, the teacher labels)."""
+    bc_probe_v: float = 0.05
+    """Behaviour cloning: RMS (V) of white probing noise on the applied drives (see ``teacher_rollout``)."""
+    bc_method: str = "lsq-embed"
+    """Behaviour cloning: "lsq-embed" (the least-squares linear map from observation to the teacher's
+    drives, written into the tanh network's near-linear regime: identity-like hidden layers at a
+    small scale; needs hidden widths >= 200), or "regression" (Adam on the MSE only). Either way
+    ``bc_epochs`` of Adam regression follow."""
+    bc_embed_scale: float = 0.05
+    """lsq-embed: first-layer scale (pre-activation = scale x obs_scale x obs; keeps tanh near-linear)."""
+    bc_lr: float = 1e-3
+    """Behaviour cloning: Adam learning rate."""
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -170,7 +194,18 @@ def resolve_reward_scale(cfg: CommonConfig) -> float:
     return auto_reward_scale(cfg) if cfg.reward_scale == "auto" else float(cfg.reward_scale)
 
 
-def make_actor(cfg: CommonConfig) -> ActorMLP:
+def warm_start(cfg, resume: bool, log=None) -> tuple[dict | None, dict, float]:
+    """The ``bc_teacher`` variant: (initial actor state_dict or None, provenance entries, wall seconds).
+    Pure RL (``bc_teacher`` = "") and resumed runs return (None, {}, 0)."""
+    if not getattr(cfg, "bc_teacher", "") or resume:
+        return None, {}, 0.0
+    actor = make_actor(cfg)
+    bc = behaviour_clone(actor, cfg, log)
+    return actor.state_dict(), {"variant": f"behaviour-cloned from {cfg.bc_teacher!r} (fir model, "
+                                           f"{cfg.scenario} exciter), then fine-tuned by RL", "bc": bc}, bc["wall_s"]
+
+
+def make_actor(cfg: CommonConfig, init_state: dict | None = None) -> ActorMLP:
     """The deterministic actor every agent ships (agents.mlp.ActorMLP). Its last layer starts 100x
     smaller than PyTorch's default and with zero bias: a random constant offset of ~1 V would meet
     the FIR model's 6-21 V/V gain near DC and swamp the first episodes."""
@@ -181,6 +216,8 @@ def make_actor(cfg: CommonConfig) -> ActorMLP:
             if name.endswith("bias") and not cfg.actor_bias:
                 p.zero_()
         actor.net[-1].bias.zero_()
+    if init_state is not None:
+        actor.load_state_dict(init_state)
     return actor
 
 
@@ -346,6 +383,133 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
             "worst_psd_pct": float(med_psd.min()), "worst_rms_pct": float(med_rms.min()), "stable": stable}
 
 
+
+# -- behaviour cloning warm start (the "bc_teacher" variant) ----------------------------------------
+def teacher_rollout(teacher, plant: str, scenario: str, rows: int, steps: int, seed: int,
+                    student: ActorMLP | None = None, probe_v: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Run controller ``teacher`` (an ``agents.base.Controller`` built for ``rows``) in the loop on
+    ``plant`` under ``scenario`` and record what the actor would see and what the teacher commands.
+
+    With ``student``, rows r >= rows // 2 are driven by the student (DAgger): the teacher still labels
+    every row, and a teacher that keeps its applied-drive history (``s_hist``, LQG) is told the drives
+    actually applied. ``probe_v``: RMS (V) of white noise added to every applied drive (the teacher is
+    told), so the observations span more than the exciter's narrow band and the student learns the
+    teacher's response out of band too (without it the student's out-of-band gain is unconstrained and
+    its loop can go unstable). Returns (obs (rows*steps, 200) float32 V, teacher drives (rows*steps, 4) float32 V,
+    clipped to +-2 V)."""
+    from plants.registry import make_plant
+    from plants.scenarios import make_scenario
+
+    p = make_plant(plant, batch_size=rows, seed=seed)
+    x0 = make_scenario(scenario).drive(steps, p.fs_hz, seed=seed, batch=rows)
+    p.reset()
+    teacher.reset(rows)
+    hist = np.zeros((rows, HISTORY, 4))
+    y = np.zeros((rows, 4))
+    obs = np.zeros((steps, rows, OBS_DIM), np.float32)
+    lab = np.zeros((steps, rows, N_ACT), np.float32)
+    drive = np.zeros((rows, 5))
+    half = rows // 2
+    probe = np.random.default_rng([seed, 0x9B0]).standard_normal((steps, rows, N_ACT)) * probe_v
+    for k in range(steps):
+        hist[:, 1:] = hist[:, :-1]
+        hist[:, 0] = y
+        o = hist.reshape(rows, OBS_DIM).astype(np.float32)
+        u_t = np.clip(np.asarray(teacher.step(y.copy(), None), dtype=np.float64), -2.0, 2.0)
+        applied = u_t.copy()
+        if student is not None:
+            with torch.no_grad():
+                applied[half:] = student(torch.from_numpy(o[half:])).numpy()
+        if probe_v:
+            applied = np.clip(applied + probe[k], -2.0, 2.0)
+        if (student is not None or probe_v) and hasattr(teacher, "s_hist"):
+            teacher.s_hist.window()[:, 0] = applied
+        obs[k], lab[k] = o, u_t
+        drive[:, 0] = x0[:, k]
+        drive[:, 1:] = applied
+        y = np.nan_to_num(np.clip(p.step(drive), -50.0, 50.0))
+    return obs.reshape(-1, OBS_DIM), lab.reshape(-1, N_ACT)
+
+
+def embed_linear_map(actor: ActorMLP, obs: np.ndarray, drives: np.ndarray, scale: float) -> float:
+    """Set ``actor`` (hidden widths >= 200) so that actor(obs) ~= obs @ K, with K the least-squares
+    map (200, 4) from ``obs`` (N, 200) V to ``drives`` (N, 4) V: layer 1 = scale * [I; 0], layers 2..
+    = [I 0; 0 0] (the tanh units stay near-linear), output = K^T / (2 * scale * obs_scale), so that
+    2 tanh(.) ~= the teacher. Biases 0. Returns the relative residual of the least-squares fit."""
+    k, *_ = np.linalg.lstsq(obs, drives, rcond=None)
+    res = float(((obs @ k - drives) ** 2).sum() / max((drives ** 2).sum(), 1e-30))
+    lin = [m for m in actor.net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for i, layer in enumerate(lin[:-1]):
+            layer.weight.zero_()
+            layer.bias.zero_()
+            n_in = layer.weight.shape[1]
+            eye = torch.eye(min(layer.weight.shape[0], n_in), OBS_DIM if i == 0 else n_in)
+            layer.weight[:eye.shape[0], :eye.shape[1]] = eye * (scale if i == 0 else 1.0)
+        out = lin[-1]
+        out.weight.zero_()
+        out.bias.zero_()
+        out.weight[:, :OBS_DIM] = torch.from_numpy(k.T / (actor.action_scale_v * scale * actor.obs_scale)).float()
+    return res
+
+
+def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = None) -> dict:
+    """Warm-start ``actor`` in place by regression (MSE, volts) onto the actions of controller
+    ``cfg.bc_teacher`` (designed on the ``fir`` model) on ``cfg.plant`` under ``cfg.scenario``
+    (the training exciter): one teacher-driven round, then ``cfg.bc_dagger_rounds`` DAgger rounds.
+    Exciter seeds 5000+ (never the evaluation seeds). Biases stay 0 unless ``cfg.actor_bias``.
+    Returns a summary dict for the provenance."""
+    from agents.base import DesignContext
+    from agents.registry import make_controller
+
+    log = log or (lambda m: print(m, file=sys.stderr))
+    t0 = time.perf_counter()
+    ctx = DesignContext(model="fir", plant=cfg.plant, scenario=cfg.scenario, batch_size=cfg.bc_rows,
+                        seed=5000 + cfg.seed)
+    teacher = make_controller(cfg.bc_teacher, ctx)
+    params = [p for n, p in actor.named_parameters() if cfg.actor_bias or not n.endswith("bias")]
+    opt = torch.optim.Adam(params, lr=cfg.bc_lr)
+    gen = torch.Generator().manual_seed(cfg.seed + 4242)
+    obs_all, lab_all, rounds = [], [], []
+    for rnd in range(1 + int(cfg.bc_dagger_rounds)):
+        o, l = teacher_rollout(teacher, cfg.plant, cfg.scenario, cfg.bc_rows, cfg.bc_steps,
+                               5000 + cfg.seed + 100 * rnd, student=(actor.eval() if rnd else None),
+                               probe_v=cfg.bc_probe_v)
+        actor.train()
+        obs_all.append(torch.from_numpy(o))
+        lab_all.append(torch.from_numpy(l))
+        obs, lab = torch.cat(obs_all), torch.cat(lab_all)
+        n = obs.shape[0]
+        if cfg.bc_method == "lsq-embed" and min(actor.hidden) >= OBS_DIM:
+            lsq = embed_linear_map(actor, obs.double().numpy(), lab.double().numpy(), cfg.bc_embed_scale)
+            with torch.no_grad():
+                mse0 = float(((actor(obs) - lab) ** 2).mean())
+            log(f"[bc {cfg.bc_teacher}] least-squares map: relative residual {lsq:.3g}; embedded MSE {mse0:.3g} V^2")
+        elif cfg.bc_method not in ("lsq-embed", "regression"):
+            raise BadInput(f"bc_method must be 'lsq-embed' or 'regression', got {cfg.bc_method!r}")
+        tot = float("nan")
+        for ep in range(int(cfg.bc_epochs)):
+            perm = torch.randperm(n, generator=gen)
+            tot = 0.0
+            for i in range(0, n, 512):
+                idx = perm[i:i + 512]
+                loss = ((actor(obs[idx]) - lab[idx]) ** 2).mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                tot += float(loss.detach()) * idx.numel()
+        with torch.no_grad():
+            mse = float(((actor(obs) - lab) ** 2).mean())
+        rounds.append({"round": rnd, "samples": int(n), "mse_v2": mse, "teacher_rms_v": float(lab.pow(2).mean().sqrt())})
+        log(f"[bc {cfg.bc_teacher}] round {rnd}: {n} samples, MSE {mse:.3g} V^2 "
+            f"(teacher drive RMS {rounds[-1]['teacher_rms_v']:.3g} V), {time.perf_counter() - t0:.0f} s")
+    actor.eval()
+    ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
+    log(f"[bc {cfg.bc_teacher}] cloned actor on sim1: RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
+        f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %")
+    return {"teacher": cfg.bc_teacher, "teacher_model": "fir", "scenario": cfg.scenario, "rounds": rounds,
+            "wall_s": round(time.perf_counter() - t0, 1), "sim1_quick_eval": ev}
+
 # -- checkpoints --------------------------------------------------------------------------------
 def save_checkpoint(path: str | Path, agent: str, cfg, modules: dict[str, Any], extra: dict) -> None:
     """Write a training checkpoint atomically: the config, the state of every module/optimizer, counters."""
@@ -412,11 +576,18 @@ class Curve:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+        tr = [r for r in self.rows if r["mean_reward_scaled"] != ""]
+        if tr:
+            ax[0].plot([r["plant_steps"] / 1e6 for r in tr], [r["mean_reward_scaled"] for r in tr], ".-",
+                       label="mean reward per step (scaled; -1 = uncontrolled)")
         ep = [r for r in self.rows if r["episode_return"] != ""]
         if ep:
-            ax[0].plot([r["plant_steps"] / 1e6 for r in ep], [r["episode_return"] for r in ep], ".-")
+            ax0b = ax[0].twinx()
+            ax0b.plot([r["plant_steps"] / 1e6 for r in ep], [r["episode_return"] for r in ep], "o", color="C1")
+            ax0b.set_ylabel("episode return (V^2, unscaled)", color="C1")
         ax[0].set_xlabel("plant-steps (millions)")
-        ax[0].set_ylabel("mean episode return (V^2, unscaled)")
+        ax[0].set_ylabel("mean reward per step (scaled)")
+        ax[0].legend(fontsize=8)
         ax[0].set_title("learning curve (training exciter)")
         ev = [r for r in self.rows if r["sim1_worst_psd_pct"] != ""]
         if ev:
@@ -521,7 +692,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     actor: ActorMLP = parts["actor"]
     modules: dict = parts["modules"]
     noise: BandNoise | None = parts.get("noise")
-    steps, updates, wall_before = 0, 0, 0.0
+    steps, updates, wall_before = 0, 0, float(parts.get("pre_wall_s", 0.0))
     curve = Curve()
     best = {"score": -math.inf, "state": None, "eval": None, "steps": 0}
     evals: list = []
@@ -532,6 +703,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         for k, m in modules.items():
             m.load_state_dict(ck["state"][k])
         ex = ck["extra"]
+        parts.setdefault("provenance", ex.get("provenance", {}))
         steps, updates, wall_before, scale = ex["steps"], ex["updates"], ex["wall_s"], ex["reward_scale"]
         curve = Curve(ex["curve"])
         best = ex["best"]
@@ -571,7 +743,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         save_checkpoint(out, agent, cfg, modules, {
             "steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
             "best": best, "evals": evals, "noise": noise.state_dict() if noise is not None else None,
-            "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold})
+            "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold,
+            "provenance": parts.get("provenance", {})})
 
     def write_actor() -> dict:
         state = best["state"] if (cfg.select != "final" and best["state"] is not None) else None
@@ -580,7 +753,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else
                           f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"),
                           selected_eval=best["eval"] if state is not None else (evals[-1][1] if evals else None),
-                          time_to_threshold=time_to_threshold)
+                          time_to_threshold=time_to_threshold, **parts.get("provenance", {}))
         save_actor(actor_file_for(out), shipped, agent, prov)
         curve.write(out.with_suffix(""))
         return prov

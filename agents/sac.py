@@ -60,11 +60,11 @@ class GaussianHead(nn.Module):
         return loc, scale
 
 
-def make_policy(cfg, spec, return_log_prob: bool = False):
+def make_policy(cfg, spec, return_log_prob: bool = False, init_state: dict | None = None):
     """The ProbabilisticActor (TanhNormal on +-2 V) around an ActorMLP body; returns (policy, ActorMLP)."""
     from torchrl.modules import ProbabilisticActor, TanhNormal
 
-    mean = C.make_actor(cfg)
+    mean = C.make_actor(cfg, init_state)
     head = GaussianHead(mean, cfg.init_std)
     policy = ProbabilisticActor(TensorDictModule(head, in_keys=["observation"], out_keys=["loc", "scale"]),
                                 in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
@@ -72,12 +72,12 @@ def make_policy(cfg, spec, return_log_prob: bool = False):
     return policy, mean, head
 
 
-def make_agent(cfg: SACConfig) -> dict:
+def make_agent(cfg: SACConfig, init_state: dict | None = None) -> dict:
     from torchrl.data import Bounded
     from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
     spec = Bounded(low=-2.0, high=2.0, shape=(4,))
-    policy, mean, head = make_policy(cfg, spec)
+    policy, mean, head = make_policy(cfg, spec, init_state=init_state)
     critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
     critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
     loss = SACLoss(policy, critic_m, num_qvalue_nets=2, loss_function=cfg.loss_function, alpha_init=cfg.alpha_init,
@@ -95,7 +95,8 @@ def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=
     from torchrl.modules import TanhNormal
 
     C.seed_everything(cfg.seed, cfg.threads)
-    a = make_agent(cfg)
+    init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
+    a = make_agent(cfg, init_state)
     loss, head = a["loss"], a["head"]
 
     def behaviour(obs):
@@ -115,7 +116,7 @@ def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_qvalue"].detach())}
 
-    parts = {"actor": a["actor"], "behaviour": behaviour, "noise": None,
+    parts = {"pre_wall_s": pre_wall_s, "provenance": prov_extra, "actor": a["actor"], "behaviour": behaviour, "noise": None,
              "modules": {"loss": loss, "opt_actor": a["opt_actor"], "opt_critic": a["opt_critic"],
                          "opt_alpha": a["opt_alpha"]}}
     return C.run_off_policy(AGENT, cfg, parts, update, out, resume=resume, progress=progress, log=log, rerun=rerun)

@@ -342,11 +342,16 @@ def psd_figure(psd: dict, label: str, plant: str, scenario: str, path: Path, ton
 # ---------------------------------------------------------------- writing
 
 def write_leaderboard(run, lb_dir: str | Path, command: str, commit: str | None = None) -> list:
-    """Write the suite's page, results JSON and figures under ``lb_dir``; returns the paths."""
+    """Write the suite's page, results JSON and figures under ``lb_dir``; returns the paths. A suite with
+    ``leaderboard.study`` gets its study page instead (``bench.studies.write_study``)."""
     from bench.runner import psd_file
     from plants.scenarios import make_scenario
 
     suite = run.suite
+    if suite.leaderboard.study:           # a study suite (issue 8): its own page, bench.studies
+        from bench.studies import write_study
+
+        return write_study(run, lb_dir, command, commit)
     lb_dir = Path(lb_dir)
     commit = commit or commit_id()
     doc = build_results(run.records, suite, command, commit)

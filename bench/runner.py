@@ -17,6 +17,17 @@ controller's own ``agents`` modules and every ``agents`` module they import, its
 external module, and the versions of python, numpy, scipy, torch, control and filterpy. A cell whose record with the same key says ``ok`` is not run again,
 so an interrupted run resumes where it stopped; failed and unavailable cells are always retried.
 
+Batched perturbed members (suite entries with ``batch:``): the cells of one batched run (same
+controller, training seed, scenario, evaluation settings and ``BatchSpec``) go to one worker as one
+job, ``evaluate(controller, plant="perturbed:TIER", seed=FIRST, batch=N)`` (row r: member FIRST + r,
+exciter seed FIRST + r), and come back as one record per member, in the same format, with
+``batch_wall_s`` (the run's wall time; ``wall_s``/``cpu_s`` are the run's divided by N). A run is
+cached per member but repeated as a whole when any member is missing.
+
+Simulation-vs-experiment cells (``sim_vs_experiment:``) call ``bench.sim2real.sim_vs_experiment``;
+their record's ``result`` is the rig run's, and ``sim_vs_experiment`` holds the NMSE of the sensor and
+actuator signals (fractions) and the simulation's result.
+
 Workers: ``concurrent.futures.ProcessPoolExecutor(jobs)`` (fork start on Linux, one torch thread per
 worker) or Ray tasks (``backend="ray"``: ``ray.init(address=$RAY_ADDRESS)``, a local instance when
 unset). Workers return records and the driver writes the files, so a cluster's workers need no shared
@@ -218,13 +229,13 @@ def _limit_threads() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
-def _psd_arrays(ev) -> dict:
+def _psd_arrays(ev, row: int = 0) -> dict:
     from bench import metrics
 
     n0 = ev.warmup_samples
     fs = 1000.0 if not ev.results else ev.results[0]["fs"]
-    f, pu = metrics.psd(ev.uncontrolled.sensors[0, n0:], fs)
-    _, pc = metrics.psd(ev.controlled.sensors[0, n0:], fs)
+    f, pu = metrics.psd(ev.uncontrolled.sensors[row, n0:], fs)
+    _, pc = metrics.psd(ev.controlled.sensors[row, n0:], fs)
     sel = f <= PSD_MAX_HZ
     return {"freqs_hz": f[sel], "uncontrolled_v2_hz": pu[sel], "controlled_v2_hz": pc[sel]}
 
@@ -243,16 +254,29 @@ def run_cell(job: dict) -> dict:
         name = job.get("checkpoint") or c["controller"]["name"]
         with warnings.catch_warnings(record=True) as caught:   # numeric warnings of a diverging loop
             warnings.simplefilter("always", RuntimeWarning)
-            ev = evaluate(name, plant=c["plant"], scenario=c["scenario"], seconds=c["evaluation"]["seconds"],
-                          warmup=c["evaluation"]["warmup"], seed=c["seed"], batch=1,
-                          model=c["controller"]["model"] or c["evaluation"]["model"],
-                          options=_options(c["controller"]["options"]))
+            if c.get("sim_vs_experiment"):
+                from bench.sim2real import sim_vs_experiment
+
+                cmp = sim_vs_experiment(name, sim_plant=c["sim_vs_experiment"], scenario=c["scenario"],
+                                        seconds=c["evaluation"]["seconds"], warmup=c["evaluation"]["warmup"],
+                                        seed=c["seed"], model=c["controller"]["model"] or c["evaluation"]["model"])
+                record["sim_vs_experiment"] = {k: cmp[k] for k in ("sim_plant", "sensor_nmse", "actuator_nmse",
+                                                                   "simulation")}
+                ev = None
+            else:
+                ev = evaluate(name, plant=c["plant"], scenario=c["scenario"], seconds=c["evaluation"]["seconds"],
+                              warmup=c["evaluation"]["warmup"], seed=c["seed"], batch=1,
+                              model=c["controller"]["model"] or c["evaluation"]["model"],
+                              options=_options(c["controller"]["options"]))
         if caught:
             record["warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught})[:5]
         record["status"] = "ok"
-        record["result"] = ev.results[0]
-        record["_psd"] = _psd_arrays(ev)
-        if job.get("rerun"):
+        if ev is None:                        # simulation vs experiment: the rig run's result, no PSD file
+            record["result"] = cmp["experiment"]
+        else:
+            record["result"] = ev.results[0]
+            record["_psd"] = _psd_arrays(ev)
+        if job.get("rerun") and ev is not None:
             from bench.recording import record_evaluation
 
             record_evaluation(ev, job["rerun"])
@@ -267,6 +291,60 @@ def run_cell(job: dict) -> dict:
     record["wall_s"] = round(time.perf_counter() - t0, 3)
     record["cpu_s"] = round(time.process_time() - cpu0, 3)   # this worker's CPU time: a load-free cost
     return record
+
+
+def run_batch(job: dict) -> list:
+    """Evaluate the members of one batched run (``job["cells"]``: their descriptions, consecutive
+    members of one tier) in one closed loop; one record per member, in member order, each as
+    ``run_cell`` would write it. Never raises: a crash fails every member with the error."""
+    _limit_threads()
+    from bench.evaluate import evaluate
+
+    cells, keys = job["cells"], job["keys"]
+    c = cells[0]
+    b = c["batch"]
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    records = [{"key": k, "cell": cc, "code_version": job["code_version"]} for k, cc in zip(keys, cells)]
+    rows = [int(cc["plant"].rsplit(":", 1)[1]) - b["first"] for cc in cells]
+    shared: dict = {}
+    try:
+        if sorted(rows) != list(range(b["size"])) or any(cc["seed"] != b["first"] + r for cc, r in zip(cells, rows)):
+            raise ValueError(f"batch {b} does not match its member cells")
+        name = job.get("checkpoint") or c["controller"]["name"]
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            ev = evaluate(name, plant=f"perturbed:{b['tier']}", scenario=c["scenario"],
+                          seconds=c["evaluation"]["seconds"], warmup=c["evaluation"]["warmup"], seed=b["first"],
+                          batch=b["size"], model=c["controller"]["model"] or c["evaluation"]["model"],
+                          options=_options(c["controller"]["options"]))
+        if caught:
+            shared["warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught})[:5]
+        for rec, cc, r in zip(records, cells, rows):
+            res = dict(ev.results[r])
+            res["plant"] = cc["plant"]                # the member, not the family the batch ran on
+            assert res["seed"] == cc["seed"]
+            rec.update(status="ok", result=res, _psd=_psd_arrays(ev, r))
+    except BadInput as exc:
+        msg = str(exc)
+        status = "unavailable" if any(m in msg for m in UNAVAILABLE_MARKERS) else "failed"
+        for rec in records:
+            rec.update(status=status, error=f"BadInput: {msg}")
+    except Exception as exc:  # noqa: BLE001 - a crashing run is recorded, the suite goes on
+        tb = traceback.format_exc(limit=8)
+        for rec in records:
+            rec.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=tb)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    for rec in records:
+        rec.update(shared)
+        rec["wall_s"] = round(wall / len(records), 3)
+        rec["cpu_s"] = round(cpu / len(records), 3)
+        rec["batch_wall_s"] = round(wall, 3)
+    return records
+
+
+def run_job(job: dict) -> list:
+    """A worker's entry point: a batched run (``run_batch``) or one cell (``run_cell``); a list of records."""
+    return run_batch(job) if "cells" in job else [run_cell(job)]
 
 
 def _options(pairs) -> dict | None:
@@ -476,8 +554,9 @@ def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: i
         # 2. the cells
         versions: dict = {}
         records: list = [None] * len(suite.cells)
-        jobs_list, job_index, stems = [], [], {}
-        cached = 0
+        jobs_list, job_index, stems = [], [], {}   # job_index[j]: the cell indices that job j scores
+        batches: dict = {}                           # batched runs: group key -> members
+        cached = n_cells = 0
         for i, cell in enumerate(suite.cells):
             ckpt = checkpoints.get((cell.label, cell.train_seed)) if cell.controller.train else None
             vkey = (cell.label, cell.train_seed)
@@ -493,6 +572,12 @@ def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: i
             if isinstance(ckpt, str):
                 records[i] = {**base, "status": "failed", "error": ckpt, "wall_s": 0.0}
                 continue
+            if cell.batch is not None:          # recordings are per single cell; batches write none
+                hit = _read_cached(cells_dir / f"{stem}.json", key)
+                gkey = (cell.label, cell.train_seed, cell.scenario, cell.evaluation, cell.batch)
+                group = batches.setdefault(gkey, {"members": [], "ckpt": ckpt})
+                group["members"].append((i, base, hit))
+                continue
             rerun = str(rerun_dir / f"{stem}.rrd") if rerun_dir is not None else None
             hit = _read_cached(cells_dir / f"{stem}.json", key)
             if hit is not None and (rerun is None or Path(rerun).is_file()):
@@ -503,23 +588,40 @@ def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: i
             if isinstance(ckpt, Path):
                 job["checkpoint"] = str(ckpt)
             jobs_list.append(job)
-            job_index.append(i)
+            job_index.append([i])
+        for group in batches.values():          # a run is repeated whole when any member is missing
+            members = group["members"]
+            if all(hit is not None for _, _, hit in members):
+                for i, _, hit in members:
+                    records[i] = hit
+                cached += len(members)
+                continue
+            job = {"cells": [b["cell"] for _, b, _ in members], "keys": [b["key"] for _, b, _ in members],
+                   "code_version": members[0][1]["code_version"]}
+            if isinstance(group["ckpt"], Path):
+                job["checkpoint"] = str(group["ckpt"])
+            jobs_list.append(job)
+            job_index.append([i for i, _, _ in members])
 
+        n_cells = sum(len(ix) for ix in job_index)
         if jobs_list:
             if executor is None:
                 executor = make_executor(backend, jobs)
-            bar = _progress(len(jobs_list), f"{suite.name}: {cached} cached, running", progress)
-            for j, rec in executor.map_unordered(run_cell, jobs_list):
-                i = job_index[j]
-                if isinstance(rec, Exception):
+            bar = _progress(n_cells, f"{suite.name}: {cached} cached, running", progress)
+            for j, recs in executor.map_unordered(run_job, jobs_list):
+                if isinstance(recs, Exception):
                     job = jobs_list[j]
-                    rec = {"key": job["key"], "cell": job["cell"], "code_version": job["code_version"],
-                           "status": "failed", "error": f"worker lost: {type(rec).__name__}: {rec}", "wall_s": 0.0}
-                _write_record(cells_dir, stems[i], rec)
-                records[i] = rec
-                bar.update(1)
-                if rec["status"] == "failed":
-                    bar.write(f"failed: {suite.cells[i].title()}: {rec['error']}", file=sys.stderr)
+                    err = f"worker lost: {type(recs).__name__}: {recs}"
+                    cells_j = job["cells"] if "cells" in job else [job["cell"]]
+                    keys_j = job["keys"] if "keys" in job else [job["key"]]
+                    recs = [{"key": k, "cell": cc, "code_version": job["code_version"], "status": "failed",
+                             "error": err, "wall_s": 0.0} for k, cc in zip(keys_j, cells_j)]
+                for i, rec in zip(job_index[j], recs):
+                    _write_record(cells_dir, stems[i], rec)
+                    records[i] = rec
+                    bar.update(1)
+                    if rec["status"] == "failed":
+                        bar.write(f"failed: {suite.cells[i].title()}: {rec['error']}", file=sys.stderr)
             bar.close()
     finally:
         if executor is not None:
@@ -528,7 +630,7 @@ def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: i
     for i, rec in enumerate(records):
         if rec["status"] != "ok":
             _write_record(cells_dir, stems[i], rec)   # failures on disk too, for inspection
-    run = SuiteRun(suite, out_dir, records, len(jobs_list), cached, time.perf_counter() - t_start)
+    run = SuiteRun(suite, out_dir, records, n_cells if jobs_list else 0, cached, time.perf_counter() - t_start)
     atomic_write_json(out_dir / "results.json", {
         "suite": suite.name, "suite_file": str(suite.path), "cells": records,
         "counts": {s: run.count(s) for s in ("ok", "failed", "unavailable")},

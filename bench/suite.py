@@ -18,15 +18,36 @@ A suite file (``bench/suites/NAME.yaml``; ``avcbench bench NAME`` or ``avcbench 
         plants: [fir, rig, {perturbed: medium, members: 4}]   # perturbed:medium:0 .. :3
         scenarios: [sim1, exp2]
         seeds: [0]                                             # or {first: 0, count: 8}
+      - controllers: [none, fxlms]      # batched members: one closed-loop run per tier (see below)
+        plants: [{perturbed: hard, members: 32, first: 0, batch: true}]
+        scenarios: [sim1]
+      - controllers: [fxlms]            # simulation vs emulated experiment (NMSE of the signals)
+        plants: [rig]
+        scenarios: [sim1]
+        sim_vs_experiment: fir
     leaderboard:           # optional: where the tables of this suite go (under leaderboard/)
       page: README.md
       results: results.json
       figures: figures
       psd: [{plant: fir, scenario: sim1}]   # Figure-10 style PSD of the leading controller
+      study: robustness    # optional: a study page (bench.studies) instead of the generic tables
     floors:                # optional: scores the shipped controllers must keep (``--check``)
       - {controller: fxlms, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 40}
 
 Instead of ``grids`` a suite may give one grid's keys (controllers/plants/scenarios/seeds) at the top.
+
+**Batched perturbed members** (``batch: true``, or ``batch: N`` for runs of at most N members): the
+members of the entry are evaluated together, one batched closed loop per run, by
+``bench.evaluate.evaluate(controller, plant="perturbed:TIER", seed=FIRST, batch=N)``, in which batch
+row r is plant member FIRST + r *and* exciter seed FIRST + r. Each member still gets its own cell and
+record (``perturbed:TIER:K``); its evaluation seed is K, the exciter seed it was scored with. The
+members must be consecutive (a count, or a list of consecutive seeds), and the grid must not give
+``seeds`` (a batched member's exciter seed is its member seed). A run is cached and resumed as a
+whole: when any member of a run is missing, the whole run is repeated.
+
+**Simulation vs experiment** (``sim_vs_experiment: SIM_PLANT``, with ``plants: [rig]``): each cell runs
+its controller on SIM_PLANT and on ``rig`` with the same drive (``bench.sim2real.sim_vs_experiment``);
+the record holds the rig result and the NMSE of the sensor and actuator signals between the two.
 
 Everything is checked before a cell runs: an unknown key (a typo), an unknown controller, plant or
 scenario, an empty list, a zero training budget, a seed list that is not a list of integers >= 0 —
@@ -49,13 +70,14 @@ FLOOR_METRICS = ("worst_peak_pct", "mean_peak_pct", "worst_rms_pct", "mean_rms_p
 
 TOP_KEYS = ("name", "description", "require_all", "evaluation", "define", "grids", "leaderboard", "floors",
             "controllers", "plants", "scenarios", "seeds")
-GRID_KEYS = ("controllers", "plants", "scenarios", "seeds", "evaluation")
+GRID_KEYS = ("controllers", "plants", "scenarios", "seeds", "evaluation", "sim_vs_experiment")
 EVAL_KEYS = ("seconds", "warmup", "model")
 DEFINE_KEYS = ("controller", "model", "options", "train")
 TRAIN_KEYS = ("agent", "plant", "steps", "seeds")
-PERTURBED_KEYS = ("perturbed", "members", "first")
+PERTURBED_KEYS = ("perturbed", "members", "first", "batch")
 SEED_KEYS = ("first", "count")
-LEADERBOARD_KEYS = ("page", "results", "figures", "title", "psd")
+LEADERBOARD_KEYS = ("page", "results", "figures", "title", "psd", "study")
+STUDIES = ("robustness", "sim2real")
 PSD_KEYS = ("plant", "scenario")
 FLOOR_KEYS = ("controller", "plant", "scenario", "metric", "min")
 DEFAULT_EVAL = {"seconds": 30.0, "warmup": 5.0, "model": "fir"}
@@ -171,9 +193,28 @@ class ControllerSpec:
 
 
 @dataclass(frozen=True)
+class BatchSpec:
+    """The batched run a perturbed member belongs to: members ``first`` .. ``first + size - 1`` of
+    ``tier`` in one closed loop (row r: member first + r, exciter seed first + r)."""
+
+    tier: str
+    first: int
+    size: int
+
+    def as_dict(self) -> dict:
+        return {"tier": self.tier, "first": self.first, "size": self.size}
+
+    @property
+    def plant(self) -> str:
+        """The plant name that ``evaluate`` runs the batch on."""
+        return f"perturbed:{self.tier}"
+
+
+@dataclass(frozen=True)
 class Cell:
     """One evaluation: a controller (for trained ones: one training seed) on one plant under one
-    scenario with one evaluation seed."""
+    scenario with one evaluation seed. ``batch``: the batched run it is scored in (perturbed members
+    only); ``compare``: the simulation plant of a simulation-vs-experiment cell (plant ``rig``)."""
 
     controller: ControllerSpec
     plant: str
@@ -181,11 +222,19 @@ class Cell:
     seed: int
     evaluation: EvalSettings
     train_seed: int | None = None
+    batch: BatchSpec | None = None
+    compare: str | None = None
 
     def describe(self) -> dict:
-        """JSON-safe description; with the code version it is what the cache key hashes."""
-        return {"controller": self.controller.as_dict(), "train_seed": self.train_seed, "plant": self.plant,
-                "scenario": self.scenario, "seed": self.seed, "evaluation": self.evaluation.as_dict()}
+        """JSON-safe description; with the code version it is what the cache key hashes. (``batch``
+        and ``compare`` appear only when set, so the keys of plain cells are those of earlier versions.)"""
+        d = {"controller": self.controller.as_dict(), "train_seed": self.train_seed, "plant": self.plant,
+             "scenario": self.scenario, "seed": self.seed, "evaluation": self.evaluation.as_dict()}
+        if self.batch is not None:
+            d["batch"] = self.batch.as_dict()
+        if self.compare is not None:
+            d["sim_vs_experiment"] = self.compare
+        return d
 
     @property
     def label(self) -> str:
@@ -215,6 +264,7 @@ class LeaderboardSpec:
     figures: str = "figures"
     title: str = ""
     psd: list = field(default_factory=list)   # [(plant, scenario)]
+    study: str | None = None                  # "robustness" | "sim2real": bench.studies writes the page
 
 
 @dataclass
@@ -355,6 +405,7 @@ class _Parser:
         return name
 
     def plants(self, value, line: int) -> list:
+        """Plant names, or (name, BatchSpec) pairs for batched perturbed members."""
         from plants.perturb import TIERS
 
         items = self.seq(value, line, "plants")
@@ -379,9 +430,30 @@ class _Parser:
                     count = self.integer(members, ml, "members", 1)
                     first = self.integer(m.get("first", 0), m.key_lines.get("first", ml), "first", 0)
                     seeds = list(range(first, first + count))
+                if "batch" in m:
+                    out += self.batched(tier, seeds, m["batch"], m.key_lines["batch"])
+                    continue
                 out += [f"perturbed:{tier}:{s}" for s in seeds]
             else:
                 out.append(self.plant_name(item, il, "a plant"))
+        return out
+
+    def batched(self, tier: str, seeds: list, batch, line: int) -> list:
+        """(plant, BatchSpec) per member: consecutive members in runs of at most ``batch`` rows."""
+        if batch is False:
+            return [f"perturbed:{tier}:{s}" for s in seeds]
+        if batch is True:
+            size = len(seeds)
+        else:
+            size = self.integer(batch, line, "batch (true, false, or the most members per run)", 1)
+        if seeds != list(range(seeds[0], seeds[0] + len(seeds))):
+            raise self.err(line, f"batched members must be consecutive (row r of a run is member first + r), "
+                           f"got {seeds}")
+        out = []
+        for start in range(0, len(seeds), size):
+            chunk = seeds[start:start + size]
+            spec = BatchSpec(tier, chunk[0], len(chunk))
+            out += [(f"perturbed:{tier}:{s}", spec) for s in chunk]
         return out
 
     def scenarios(self, value, line: int) -> list:
@@ -534,6 +606,22 @@ def load_suite(suite: str | Path) -> Suite:
         plants = p.plants(g["plants"], kl["plants"])
         scenarios = p.scenarios(g["scenarios"], kl["scenarios"])
         seeds = p.seeds(g["seeds"], kl["seeds"]) if "seeds" in g else [0]
+        if "seeds" in g and any(isinstance(x, tuple) for x in plants):
+            raise p.err(kl["seeds"], "this grid has batched perturbed members, whose exciter seed is their member "
+                        "seed (row r: member first + r, exciter seed first + r): drop 'seeds' here or put the "
+                        "batched entries in a grid of their own")
+        compare = None
+        if "sim_vs_experiment" in g:
+            compare = p.plant_name(g["sim_vs_experiment"], kl["sim_vs_experiment"], "sim_vs_experiment")
+            if compare == "rig" or compare.startswith("perturbed:") and compare.count(":") == 1:
+                raise p.err(kl["sim_vs_experiment"], f"sim_vs_experiment names the simulation plant compared with "
+                            f"the rig: one model plant (fir, ode, ...), got {compare!r}")
+            if plants != ["rig"]:
+                raise p.err(kl["plants"], "a grid with sim_vs_experiment runs on the rig: give plants: [rig]")
+            for spec, cl in ctrls:
+                if spec.options:
+                    raise p.err(cl, f"controller {spec.label!r}: sim_vs_experiment cells take no controller options "
+                                "(bench.sim2real.sim_vs_experiment has none)")
         for spec, cl in ctrls:
             prev = controllers.get(spec.label)
             if prev and prev[0] != spec:
@@ -541,9 +629,10 @@ def load_suite(suite: str | Path) -> Suite:
             controllers.setdefault(spec.label, (spec, cl))
             for tseed in (spec.train_seeds or (None,)):
                 for plant in plants:
+                    plant, bspec = plant if isinstance(plant, tuple) else (plant, None)
                     for scen in scenarios:
-                        for seed in seeds:
-                            cell = Cell(spec, plant, scen, seed, ev, tseed)
+                        for seed in ([int(plant.rsplit(":", 1)[1])] if bspec else seeds):
+                            cell = Cell(spec, plant, scen, seed, ev, tseed, bspec, compare)
                             if cell not in seen:
                                 seen.add(cell)
                                 cells.append(cell)
@@ -562,6 +651,10 @@ def load_suite(suite: str | Path) -> Suite:
         for k in ("page", "results", "figures", "title"):
             if k in m:
                 setattr(lb, k, p.name(m[k], m.key_lines[k], f"leaderboard.{k}"))
+        if "study" in m:
+            if m["study"] not in STUDIES:
+                raise p.err(m.key_lines["study"], f"unknown study {m['study']!r}; accepted: {', '.join(STUDIES)}")
+            lb.study = m["study"]
         for k in ("page", "results", "figures"):
             v = getattr(lb, k)
             if Path(v).is_absolute() or ".." in Path(v).parts:

@@ -34,13 +34,20 @@ class _RegisterAfterGymnasiumImport:
     """A one-shot ``sys.meta_path`` finder: lets the normal finders locate ``gymnasium``, then runs
     ``register_gym_envs`` as soon as the module has finished executing."""
 
+    _busy = False
+
     def find_spec(self, fullname, path=None, target=None):
-        if fullname != "gymnasium":
+        # stay installed until gymnasium really executes: libraries (torchrl) probe it with
+        # importlib.util.find_spec first, which must not use the hook up
+        if fullname != "gymnasium" or self._busy:
             return None
-        sys.meta_path.remove(self)
         from importlib.util import find_spec
 
-        spec = find_spec(fullname)
+        self._busy = True
+        try:
+            spec = find_spec(fullname)
+        finally:
+            self._busy = False
         if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
             return spec
         loader = spec.loader
@@ -48,6 +55,8 @@ class _RegisterAfterGymnasiumImport:
 
         def exec_then_register(module):
             exec_module(module)
+            if self in sys.meta_path:
+                sys.meta_path.remove(self)
             register_gym_envs()
 
         class _Loader:  # delegate everything else to the real loader

@@ -8,7 +8,17 @@ identifies their paths jointly. Methods:
 - ``lms``: the paper's update w <- w + 2 mu e x, sample by sample, for ``epochs`` passes; ``mu``
   defaults to ``LMS_MU_FRACTION / (N * input power)`` (a fraction of the stability bound);
 - ``nlms``: w <- w + mu e x / (eps + ||x||^2);
-- ``ls``: batch least squares (the optimum LMS converges to), ``numpy.linalg.lstsq``.
+- ``ls``: batch least squares (the optimum of the fit), Cholesky or ``numpy.linalg.lstsq``;
+- ``ridge`` (the default, and the shipped ``fir``): least squares with a Tikhonov penalty
+  ``RIDGE_REL * trace(Phi^T Phi) / p`` on the taps.
+
+Why ridge: the records excite only 50-60 Hz, so the taps are determined only in that band. Plain
+least squares fills the rest with whatever fits the noise: the LS model's actuator-to-sensor gain
+reaches 21 V/V at DC and 19 V/V at 500 Hz where the rig's is below 0.25, and sensor feedback on such
+a model goes unbounded at tiny gains. LMS started from zero (the paper) never grows the unexcited
+directions; ridge is the deterministic form of that minimum-norm behaviour. ``RIDGE_REL = 0.01``
+keeps every held-out path NMSE below the paper's 20 % (worst 15 %) and the out-of-band gains below
+1.5 V/V (``tests/test_plants.py`` pins both).
 """
 from __future__ import annotations
 
@@ -20,7 +30,9 @@ import numpy as np
 from plants.base import INPUT_NAMES, N_INPUTS, N_OUTPUTS, OUTPUT_NAMES
 from plants.errors import BadInput
 
-METHODS = ("lms", "nlms", "ls")
+METHODS = ("lms", "nlms", "ls", "ridge")
+RIDGE_REL = 0.01
+DEFAULT_METHOD = "ridge"
 LMS_MU_FRACTION = 0.2
 NLMS_MU = 0.05
 DEFAULT_EPOCHS = 3
@@ -96,7 +108,7 @@ def _lms(x: np.ndarray, d: np.ndarray, taps: int, mu: float | None, epochs: int,
     return w
 
 
-def identify(records, taps: int = 50, method: str = "ls", mu: float | None = None,
+def identify(records, taps: int = 50, method: str = DEFAULT_METHOD, mu: float | None = None,
              epochs: int = DEFAULT_EPOCHS, split: float = 0.7, require_all: bool = True) -> Identification:
     """Identify from ``records`` (a list of ``plants.measurements.Measurement`` with inputs named
     x0..x4 and outputs d1..d4). Raises ``BadInput`` on records that cannot identify the plant
@@ -129,6 +141,11 @@ def identify(records, taps: int = 50, method: str = "ls", mu: float | None = Non
         d = rec.outputs
         if method == "ls":
             w = _least_squares(regressors(x[:n_est], taps), d[:n_est]).T
+        elif method == "ridge":
+            phi = regressors(x[:n_est], taps)
+            gram = phi.T @ phi
+            lam = RIDGE_REL * np.trace(gram) / gram.shape[0]
+            w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), phi.T @ d[:n_est]).T
         else:
             w = _lms(x[:n_est], d[:n_est], taps, mu, epochs, normalised=(method == "nlms"))
         w = w.reshape(N_OUTPUTS, len(driven), taps)
@@ -153,6 +170,6 @@ def shipped_records():
     return [load_measurement(p) for p in record_files()]
 
 
-def identify_shipped(method: str = "ls", taps: int = 50, **kw) -> Identification:
+def identify_shipped(method: str = DEFAULT_METHOD, taps: int = 50, **kw) -> Identification:
     """Identify from the shipped rig records."""
     return identify(shipped_records(), taps=taps, method=method, **kw)

@@ -57,3 +57,15 @@ def test_no_controller_beats_the_bound(short_plant, scenario):
         assert not ctl_ms < bound_ms * (1 - 1e-3) - 1e-9 * unc_ms, (name, ctl_ms, bound_ms)
         checked.append(name)
     assert {"none", "fxlms", "fxlms-fb", "lqr", "lqg"} <= set(checked)
+
+
+def test_bound_keeps_within_the_drive_limit_on_weak_perturbed_members():
+    """perturbed:medium rows 0 and 2 (seed 0) need more than 2 V to cancel sim1 exactly: the bound
+    raises its effort penalty for them instead of being clipped, and still removes most of each peak."""
+    ev = evaluate("bound", plant="perturbed:medium", scenario="sim1", seconds=4, warmup=2, batch=4,
+                  options={"design_seconds": 6.0})
+    info = ev.results[0]["controller_info"]
+    assert info["limited_rows"], info
+    for r in ev.results:
+        assert r["actuator_max_abs_v"] < 2.0 and r["stable"]
+        assert min(p["reduction_pct"] for p in r["psd_peaks"]) > 80.0

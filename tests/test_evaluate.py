@@ -86,6 +86,7 @@ class Exploding(Controller):
         self.k = 0
 
     def step(self, sensors_v, reference_v=None):
+        self.k += 1
         return np.full((len(sensors_v), 4), np.nan if self.k > 10 else 1e9)
 
 

@@ -128,3 +128,55 @@ def test_frozen_realisation_reproduces_the_frozen_controller(cls):
         q = a @ q + b @ v
         u = ctrl.step(y[None], np.array([x]) if cls.uses_reference else None)[0]
         np.testing.assert_allclose(u, u_ss, atol=1e-10)
+
+
+def tone_residual(sensors: np.ndarray, f_hz: float, fs_hz: float = 1000.0) -> float:
+    """RMS amplitude (V) of the f_hz component in sensors (T, 4), by projection on cos/sin."""
+    t = np.arange(sensors.shape[0]) / fs_hz
+    basis = np.stack([np.cos(2 * np.pi * f_hz * t), np.sin(2 * np.pi * f_hz * t)], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, sensors, rcond=None)
+    return float(np.sqrt(np.mean(coef ** 2)))
+
+
+def test_whitener_equalises_a_strong_and_a_weak_tone():
+    """Option whiten: after listening (no control), the prediction-error filter h makes the FxLMS
+    reference's tones nearly equal in power, where the sensors have them 20 dB apart."""
+    from scipy.signal import lfilter
+
+    w = known_plant()
+    t = np.arange(1500) / 1000.0
+    x0 = (0.5 * np.sin(2 * np.pi * 52 * t) + 0.05 * np.sin(2 * np.pi * 58 * t + 1.0))[None]
+    ctrl = FeedbackFxLMS(DesignContext(options={"whiten": 16, "whiten_seconds": 1.0}), secondary_path=w[:, 1:])
+    run = run_loop(FIRPlant(w), ctrl, x0)
+    assert np.all(run.drives[0, :1000] == 0.0)              # listening: no control
+    h = ctrl.h_white[0]
+    y = run_loop(FIRPlant(w), None, x0).sensors[0, 500:1500]
+    raw = tone_residual(y, 58.0) / tone_residual(y, 52.0)
+    white = lfilter(h, [1.0], y, axis=0)[100:]
+    ratio = tone_residual(white, 58.0) / tone_residual(white, 52.0)
+    assert raw < 0.15 and 0.3 < ratio < 3.0, (raw, ratio)
+
+
+def test_frozen_whitened_controller_is_its_effective_imc_filters():
+    """Frozen, the whitened controller is the FIR bank W * h in IMC form (what the C export runs)."""
+    w = known_plant()
+    x0 = white_reference(3000, seed=11)
+    ctrl = FeedbackFxLMS(DesignContext(options={"taps": 6, "mu": 0.02, "whiten": 4, "whiten_seconds": 0.3}),
+                         secondary_path=w[:, 1:])
+    run_loop(FIRPlant(w), ctrl, x0)
+    ctrl.freeze()
+    ctrl.reset(1)                                   # frozen: filters and whitener are kept
+    big_w, g = ctrl.effective_imc()
+    assert big_w.shape == (4, 4, 6 + 4) and np.abs(big_w).max() > 0
+    rng = np.random.default_rng(3)
+    r_hist, u_hist = np.zeros((big_w.shape[2], 4)), np.zeros((g.shape[2], 4))
+    for _ in range(300):
+        y = 0.05 * rng.standard_normal(4)
+        r = y - np.einsum("jak,ka->j", g, u_hist)
+        r_hist = np.roll(r_hist, 1, axis=0)
+        r_hist[0] = r
+        want = np.einsum("oik,ki->o", big_w, r_hist)
+        got = ctrl.step(y[None])[0]
+        np.testing.assert_allclose(got, want, atol=1e-10)
+        u_hist = np.roll(u_hist, 1, axis=0)
+        u_hist[0] = np.clip(got, -2.0, 2.0)

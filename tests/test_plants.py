@@ -74,15 +74,22 @@ def test_sim1_uncontrolled_rms_has_the_papers_order_and_52hz_leads():
 def test_identification_meets_the_papers_check_on_all_20_paths():
     from plants.identify import identify_shipped
 
-    r = identify_shipped("ls")
+    r = identify_shipped()
     assert r.nmse.shape == (4, 5) and np.all(r.nmse < 0.20), r.nmse
+
+
+def test_shipped_fir_has_bounded_gain_outside_the_identified_band():
+    from plants.fir import load_fir_plant
+
+    gain = np.abs(load_fir_plant().frequency_response([0.0, 10.0, 30.0, 80.0, 120.0, 200.0, 500.0]))
+    assert gain.max() < 2.0, "plain LS on 50-60 Hz records reaches 79 V/V here"
 
 
 def test_shipped_fir_plant_is_the_identification_of_the_shipped_records():
     from plants.fir import SHIPPED_PLANT, load_plant_file
     from plants.identify import identify_shipped
 
-    np.testing.assert_allclose(load_plant_file(SHIPPED_PLANT)["weights"], identify_shipped("ls").weights, atol=1e-9)
+    np.testing.assert_allclose(load_plant_file(SHIPPED_PLANT)["weights"], identify_shipped().weights, atol=1e-9)
 
 
 def test_lms_converges_towards_least_squares():

@@ -21,7 +21,7 @@ def local_ray():
     ray.shutdown()
 
 
-def test_ray_and_local_backends_give_identical_results(tmp_path, local_ray):
+def test_ray_and_local_backends_give_identical_results_for_single_and_batched_cells(tmp_path, local_ray):
     p = tmp_path / "s.yaml"
     p.write_text(textwrap.dedent("""
         evaluation: {seconds: 0.5, warmup: 0.2}
@@ -30,6 +30,9 @@ def test_ray_and_local_backends_give_identical_results(tmp_path, local_ray):
             plants: [fir, rig]
             scenarios: [sim1]
             seeds: [0, 1]
+          - controllers: [fxlms]              # a batched run: one Ray task, one record per member
+            plants: [{perturbed: easy, members: 2, batch: true}]
+            scenarios: [sim1]
         """))
     suite = load_suite(p)
     on_ray = run_suite(suite, tmp_path / "ray", backend="ray", jobs=2, progress=False)

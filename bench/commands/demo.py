@@ -50,9 +50,9 @@ def command(out_dir, seconds, warmup, plots):
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    click.echo("== 1. Identification: 5-in/4-out FIR, 50 taps, least squares, from the shipped rig records")
-    ident = identify_shipped("ls")
-    save_plant_file(out / "fir_plant.npz", ident.weights, 1000.0, "ls", "made by `avcbench demo`", ident.nmse)
+    click.echo("== 1. Identification: 5-in/4-out FIR, 50 taps, ridge least squares, from the shipped rig records")
+    ident = identify_shipped("ridge")
+    save_plant_file(out / "fir_plant.npz", ident.weights, 1000.0, "ridge", "made by `avcbench demo`", ident.nmse)
     same = np.allclose(ident.weights, load_plant_file(SHIPPED_PLANT)["weights"], atol=1e-9)
     click.echo(f"   held-out NMSE per path: worst {100 * np.nanmax(ident.nmse):.2f} %, median "
                f"{100 * np.nanmedian(ident.nmse):.2f} % (paper's check: all below 20 %); "

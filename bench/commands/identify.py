@@ -9,8 +9,9 @@ from bench.cliutil import emit_json, info
 @click.command(name="identify")
 @click.argument("data", nargs=-1, type=click.Path(dir_okay=False))
 @click.option("--taps", default=50, show_default=True, type=click.IntRange(min=1), help="FIR taps per path.")
-@click.option("--method", default="ls", show_default=True, type=click.Choice(["lms", "nlms", "ls"]),
-              help="lms: the paper's update; nlms: normalised; ls: batch least squares.")
+@click.option("--method", default="ridge", show_default=True, type=click.Choice(["lms", "nlms", "ls", "ridge"]),
+              help="lms: the paper's update; nlms: normalised; ls: batch least squares; ridge: LS with a "
+                   "small Tikhonov penalty (bounded out-of-band gains; see plants/identify.py).")
 @click.option("--mu", default=None, type=float, help="(N)LMS step size (default: see plants/identify.py).")
 @click.option("--epochs", default=None, type=click.IntRange(min=1), help="(N)LMS passes over the data.")
 @click.option("--out", "out", default=None, type=click.Path(dir_okay=False), help="Write the plant file (.npz) here.")

@@ -1,26 +1,49 @@
-# Issue 8, part 3 (shell): sim-to-real on the rig emulator. Controllers trained/designed on `fir`,
-# on `ode` and on `ode-corrected`, evaluated on `rig` (the paper's Experiments #1-#3 and the 55 Hz
-# sine of its Section 5). Its own page leaderboard/sim2real.md.
+# Issue 8, part 3: sim-to-real with the rig emulator as the hardware (every rig number is an
+# "emulated experiment"). Page: leaderboard/sim2real.md (bench/studies.py), the paper's tables
+# side by side with ours.
+#   (a) designed/trained on `fir`, on `rig` under sim1/exp2/exp3 (the paper's Experiments #1-#3);
+#   (b) designed on `ode` (the paper's 3-DOF model), on `rig` under a 55 Hz sine (its Section 5);
+#   (c) designed on `ode-corrected` (the residual loop's model), on `rig` under the 55 Hz sine and sim1;
+#   (d) simulation (`fir`) vs emulated experiment (`rig`): NMSE of the sensor and actuator signals.
+# The model-based classical controllers take their design model from `model:` (FxLMS, feedback FxLMS:
+# the secondary paths; LQG: every path). RL agents trained on `ode` / `ode-corrected` are in
+# sim2real-rl.yaml (`train` controllers): not run here, see its header for the budget.
+# Records of the paper's length: 30 s scored after 5 s; one exciter seed (0).
 description: >-
-  Sim-to-real with the rig emulator as the hardware: DDPG/TD3 trained on `fir`, `ode` and
-  `ode-corrected` (3 training seeds each), FxLMS designed on `fir`; evaluated on `rig`.
+  Sim-to-real with the rig emulator as the hardware: classical controllers designed on `fir`, `ode`
+  and `ode-corrected` and the shipped policies (trained on `fir`), evaluated on `rig`, 30 s scored after
+  5 s, exciter seed 0.
 
 require_all: false
 
 evaluation: {seconds: 30, warmup: 5, model: fir}
 
 define:
-  ddpg@fir: {train: {agent: ddpg, plant: fir, steps: 200000, seeds: [0, 1, 2]}}
-  ddpg@ode: {train: {agent: ddpg, plant: ode, steps: 200000, seeds: [0, 1, 2]}}
-  ddpg@ode-corrected: {train: {agent: ddpg, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2]}}
-  td3@fir: {train: {agent: td3, plant: fir, steps: 200000, seeds: [0, 1, 2]}}
-  td3@ode: {train: {agent: td3, plant: ode, steps: 200000, seeds: [0, 1, 2]}}
+  fxlms@ode: {controller: fxlms, model: ode}
+  fxlms-fb@ode: {controller: fxlms-fb, model: ode}
+  lqg@ode: {controller: lqg, model: ode}
+  fxlms@ode-corrected: {controller: fxlms, model: ode-corrected}
+  fxlms-fb@ode-corrected: {controller: fxlms-fb, model: ode-corrected}
+  lqg@ode-corrected: {controller: lqg, model: ode-corrected}
 
 grids:
-  - controllers: [none, fxlms, ddpg, ddpg@fir, ddpg@ode, ddpg@ode-corrected, td3@fir, td3@ode]
+  # (a) designed/trained on fir: the paper's Experiments #1-#3
+  - controllers: [none, fxlms, fxlms-fb, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
     plants: [rig]
-    scenarios: [sim1, exp2, exp3, "tones:55"]
-    seeds: [0, 1, 2]
+    scenarios: [sim1, exp2, exp3]
+    seeds: [0]
+  # (b), (c): the design model changes, the rig stays; fir-designed rows for comparison
+  - controllers: [none, fxlms, fxlms-fb, lqg, ddpg, fxlms@ode, fxlms-fb@ode, lqg@ode,
+                  fxlms@ode-corrected, fxlms-fb@ode-corrected, lqg@ode-corrected]
+    plants: [rig]
+    scenarios: ["tones:55", sim1]
+    seeds: [0]
+  # (d) simulation on fir vs emulated experiment on rig, same drive (paper: Exp #1)
+  - controllers: [fxlms, fxlms-fb, lqg, ddpg]
+    plants: [rig]
+    scenarios: [sim1]
+    seeds: [0]
+    sim_vs_experiment: fir
 
 leaderboard:
   title: "Sim-to-real on the rig emulator (suite sim2real)"
@@ -29,3 +52,5 @@ leaderboard:
   figures: figures
   psd:
     - {plant: rig, scenario: sim1}
+    - {plant: rig, scenario: "tones:55"}
+  study: sim2real
