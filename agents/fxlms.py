@@ -70,7 +70,9 @@ class FxLMSCore:
             require(self.w_frozen.shape[0] in (1, b),
                     f"frozen filters of {self.w_frozen.shape[0]} rows cannot serve a batch of {b}")
             self.w[:] = self.w_frozen
-        self.v_hist = History(b, max(self.taps, self.n_sec), (self.n_ref,))
+        # references channel-first, (B, n_ref, time): the filtered-reference product reads the window
+        # as a (B * n_ref, N) matrix without a copy
+        self.v_hist = History(b, max(self.taps, self.n_sec), (), lead_shape=(self.n_ref,))
         # filtered references, sensor axis first: (B, 4 sensors, taps, n_ref, 4 actuators)
         self.r_hist = History(b, self.taps, (self.n_ref, N_ACTUATORS), lead_shape=(N_SENSORS,))
         self.power = np.zeros(b)
@@ -93,9 +95,8 @@ class FxLMSCore:
         if not self.adapting or self.steps < self.warm_steps:
             return
         b = self.batch_size
-        blown = ~(np.abs(e).max(axis=1) <= self.error_limit_v)
-        if blown.any():
-            self._mark(blown)
+        if not np.abs(e).max() <= self.error_limit_v:                     # one reduction when all is well
+            self._mark(~(np.abs(e).max(axis=1) <= self.error_limit_v))
         if self.any_diverged:
             e = np.where(self.diverged[:, None], 0.0, e)
         rwin = self.r_hist.window().reshape(b, N_SENSORS, -1)              # (B, 4j, taps*n_ref*4a)
@@ -128,12 +129,9 @@ class FxLMSCore:
         """Append the reference sample v(n) (B, n_ref) and its filtered version r(n)."""
         b = self.batch_size
         self.v_hist.push(v)
-        vwin = self.v_hist.window()[:, :self.n_sec]                         # (B, N, n_ref)
-        if self.n_ref == 1:
-            r = (vwin[:, :, 0] @ self._s_flat).reshape(b, N_SENSORS, 1, N_ACTUATORS)
-        else:
-            r = np.swapaxes(vwin, 1, 2).reshape(b * self.n_ref, self.n_sec) @ self._s_flat
-            r = r.reshape(b, self.n_ref, N_SENSORS, N_ACTUATORS).swapaxes(1, 2)   # (B, 4j, n_ref, 4a)
+        vwin = self.v_hist.window()[:, :, :self.n_sec]                      # (B, n_ref, N)
+        r = vwin.reshape(b * self.n_ref, self.n_sec) @ self._s_flat
+        r = r.reshape(b, self.n_ref, N_SENSORS, N_ACTUATORS).swapaxes(1, 2)   # (B, 4j, n_ref, 4a)
         old = self.r_hist.oldest()
         self.power += np.einsum("bjia,bjia->b", r, r) - np.einsum("bjia,bjia->b", old, old)
         self.r_hist.push(r)
@@ -144,13 +142,14 @@ class FxLMSCore:
 
     def output(self) -> np.ndarray:
         """u(n) (B, 4) V from the reference window (0 on rows that diverged)."""
-        x = self.v_hist.window()[:, :self.taps].reshape(self.batch_size, 1, -1)
+        x = self.v_hist.window()[:, :, :self.taps]                           # (B, n_ref, taps)
+        x = (x if self.n_ref == 1 else np.swapaxes(x, 1, 2)).reshape(self.batch_size, 1, -1)   # (k, i) order
         u = (x @ self.w)[:, 0, :]
         if self.pre is not None:
             self.u_pre.push(u)
             u = self.u_pre.window().reshape(self.batch_size, -1) @ self._t_flat
-        bad = ~(np.abs(u).max(axis=1) <= self.drive_guard_v)              # NaN counts as bad
-        if bad.any():
+        if not np.abs(u).max() <= self.drive_guard_v:                     # NaN counts as bad
+            bad = ~(np.abs(u).max(axis=1) <= self.drive_guard_v)
             self._mark(bad)
             u = np.where(bad[:, None], 0.0, u)
         return u

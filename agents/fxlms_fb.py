@@ -19,7 +19,10 @@ channels pooled), and designs the order-p prediction-error filter h = [1, -a] (L
 ``scipy.linalg.solve_toeplitz``; ``whiten_ridge`` adds that fraction of the power as a white floor,
 which bounds the notch depth). The FxLMS reference is then h * d^, whose tones have nearly equal power,
 so all of them converge at the same rate. It uses the sensors only. A frozen controller's filters
-are W * h (``effective_imc``).
+are W * h (``effective_imc``). Off by default. On fir/sim1 it lifted the worst PSD peak from 78 % to
+92 % on one identified model and lowered it from 76 % to 59 % on the next. It also hurt exp2/exp3 (the
+sideband jitter of LMS between tones 3 Hz apart, not the convergence rate, seems to set the 55 Hz
+floor).
 """
 from __future__ import annotations
 

@@ -426,7 +426,10 @@ class LQG(_LQBase):
     ``disturbance`` ("band" default; "scenario" gives it the tones, which DDPG is not given),
     ``resonator_radius``, ``band_lo_hz``, ``band_hi_hz``, ``sensor_noise_v`` (1e-3 V),
     ``disturbance_rms_v`` (0.3 V), ``model_order`` (0: the exact FIR realisation; n > 0: its
-    balanced truncation to n states, which designs much faster).
+    balanced truncation to n states). Measured on the shipped model, where the large out-of-band gains
+    dominate the Hankel singular values: 80 states leave a 27 % error in the 55 Hz response (relative
+    to the largest in-band gain) and 150 states leave 5 %; only the Hankel rank (196) is exact. So the
+    default stays exact, and the design speed comes from doubling and the cache instead.
 
     ``step`` runs the predictor in observer form (``observer_form``): the same recursion as
     z^(n) = A z^(n-1) + B s(n-1) + L (y(n-1) - C z^(n-1) - D s(n-1)), u(n) = -K z^(n) with s the

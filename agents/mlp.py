@@ -50,6 +50,9 @@ class ActorMLP(nn.Module):
         self.action_scale_v = float(action_scale_v)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.ndim < 1 or obs.shape[-1] != self.obs_dim:
+            raise BadInput(f"observation must have {self.obs_dim} values per row (50 samples x 4 sensors), "
+                           f"got shape {tuple(obs.shape)}")
         return torch.tanh(self.net(obs * self.obs_scale)) * self.action_scale_v
 
 
@@ -123,6 +126,10 @@ class ActorController(Controller):
         return self._hist.reshape(self._hist.shape[0], OBS_DIM).astype(np.float32)
 
     def step(self, sensors_v, reference_v=None):
+        sensors_v = np.asarray(sensors_v, dtype=np.float64)
+        if sensors_v.shape != (self._hist.shape[0], N_SENSORS):
+            raise BadInput(f"sensors must have shape ({self._hist.shape[0]}, {N_SENSORS}) (one observation of "
+                           f"{OBS_DIM} values per row is built from them), got {tuple(sensors_v.shape)}")
         self._hist[:, 1:] = self._hist[:, :-1]
         self._hist[:, 0] = sensors_v
         with torch.no_grad():

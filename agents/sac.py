@@ -103,15 +103,19 @@ def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=
         loc, scale = head(obs)
         return TanhNormal(loc, scale, low=-2.0, high=2.0).sample().clamp(-2.0, 2.0)
 
+    n_upd = [0]
+
     def update(batch) -> dict:
         # --- the algorithm: twin soft-Q critics, actor to max Q - alpha log pi, temperature to the target ---
+        # (the actor and temperature wait for ``critic_warmup_updates`` critic steps, as in ddpg/td3)
+        n_upd[0] += 1
         td = loss(batch)
         total = td["loss_actor"] + td["loss_qvalue"] + td["loss_alpha"]
         for k in ("opt_actor", "opt_critic", "opt_alpha"):
             a[k].zero_grad()
         total.backward()
         torch.nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip)
-        for k in ("opt_actor", "opt_critic", "opt_alpha"):
+        for k in (("opt_actor", "opt_critic", "opt_alpha") if n_upd[0] > cfg.critic_warmup_updates else ("opt_critic",)):
             a[k].step()
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_qvalue"].detach())}

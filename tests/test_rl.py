@@ -109,7 +109,14 @@ def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
     assert p.returncode == 2 and "not 'td3'" in p.stderr
 
 
-SHIPPED = [n for n in ("ddpg", "td3", "sac", "ppo") if (ROOT / "agents" / "policies" / f"{n}.pt").is_file()]
+# The policies this revision ships (agents/policies/README.md). A listed file that is missing fails;
+# a .pt file in the folder that is not listed fails too, so the list and the folder cannot drift apart.
+SHIPPED = ("ddpg", "td3", "sac")
+POLICY_DIR = ROOT / "agents" / "policies"
+
+
+def test_the_policy_folder_holds_exactly_the_listed_policies():
+    assert sorted(p.stem for p in POLICY_DIR.glob("*.pt")) == sorted(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -117,9 +124,38 @@ def test_shipped_policy_reduces_every_sensor_rms_on_sim1(name):
     from agents.mlp import ActorController
     from bench.evaluate import evaluate
 
-    actor, meta = load_actor(ROOT / "agents" / "policies" / f"{name}.pt")
-    assert meta["provenance"]["command"] and "wall_time_s" in meta["provenance"]
+    actor, meta = load_actor(POLICY_DIR / f"{name}.pt")
+    prov = meta["provenance"]
+    assert meta["agent"] == name and prov["command"] and "wall_time_s" in prov and "seed" in prov
     ev = evaluate(ActorController(actor, name), plant="fir", scenario="sim1", seconds=5.0, warmup=1.0)
     res = ev.results[0]
     assert res["stable"]
     assert all(r > 0 for r in res["rms"]["reduction_pct"]), res["rms"]["reduction_pct"]
+
+
+def test_embedded_linear_map_reproduces_the_least_squares_gain():
+    """The lsq-embed warm start: a 3 x 200 tanh actor reproduces obs @ K at sensor-sized observations."""
+    g = np.random.default_rng(1)
+    obs = g.normal(0, 0.05, (4000, 200))
+    k = g.normal(0, 0.2, (200, 4))
+    drives = obs @ k
+    actor = C.make_actor(C.CommonConfig())
+    res = C.embed_linear_map(actor, obs, drives, scale=0.05)
+    assert res < 1e-12
+    test_obs = g.normal(0, 0.05, (256, 200))
+    want = test_obs @ k
+    got = actor(torch.from_numpy(test_obs).float()).detach().numpy()
+    assert np.sqrt(((got - want) ** 2).mean()) < 0.03 * np.sqrt((want ** 2).mean())
+
+
+def test_actor_and_actor_controller_refuse_an_observation_of_the_wrong_size():
+    from agents.mlp import ActorController
+
+    actor = C.make_actor(C.CommonConfig())
+    with pytest.raises(BadInput, match="200 values per row"):
+        actor(torch.zeros(3, 199))
+    ctl = ActorController(actor)
+    ctl.reset(2)
+    with pytest.raises(BadInput, match=r"sensors must have shape \(2, 4\)"):
+        ctl.step(np.zeros((2, 3)))
+    assert ctl.step(np.zeros((2, 4))).shape == (2, 4)
