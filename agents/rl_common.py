@@ -122,6 +122,9 @@ class OffPolicyConfig(CommonConfig):
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
     explore_white_v: float = 0.002
     """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
+    actor_trainable: str = "all"
+    """Which actor weights the RL optimizer moves: "all", or "last" (the output layer only: a small,
+    linear change of the actor's gain, for fine-tuning a warm-started actor without detuning it)."""
     bc_teacher: str = ""
     """Variant switch. "" (default): pure RL from a near-zero actor. A controller name (e.g. "lqg",
     "fxlms-fb", built by ``agents.registry.make_controller`` on the ``fir`` model): the actor is first
@@ -225,7 +228,16 @@ def actor_trainables(params, cfg: CommonConfig) -> list:
     """The actor parameters an optimizer should move (biases excluded unless ``cfg.actor_bias``).
     ``params``: a loss module's TensorDictParams of the actor network."""
     flat = params.flatten_keys()
-    return [v for k, v in flat.items() if cfg.actor_bias or not k.endswith("bias")]
+    keep = [(k, v) for k, v in flat.items() if cfg.actor_bias or not k.endswith("bias")]
+    mode = getattr(cfg, "actor_trainable", "all")
+    if mode == "last":
+        last = f"net.{2 * len(cfg.hidden)}."
+        keep = [(k, v) for k, v in keep if last in k]
+    elif mode != "all":
+        raise BadInput(f"actor_trainable must be 'all' or 'last', got {mode!r}")
+    if not keep:
+        raise BadInput("actor_trainables: no actor parameter left to train")
+    return [v for _, v in keep]
 
 
 class CriticMLP(nn.Module):
@@ -750,8 +762,11 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         state = best["state"] if (cfg.select != "final" and best["state"] is not None) else None
         shipped = make_actor(cfg)
         shipped.load_state_dict(state if state is not None else actor.state_dict())
+        warm = getattr(cfg, "critic_warmup_updates", 0)
+        sel_upd = best.get("updates", 0) if state is not None else updates
         prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else
                           f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"),
+                          updates_at_selection=int(sel_upd), actor_moved_by_rl=bool(sel_upd > warm),
                           selected_eval=best["eval"] if state is not None else (evals[-1][1] if evals else None),
                           time_to_threshold=time_to_threshold, **parts.get("provenance", {}))
         save_actor(actor_file_for(out), shipped, agent, prov)
@@ -798,7 +813,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                     time_to_threshold = {"wall_s": round(wall(), 1), "plant_steps": steps}
                 if score > best["score"]:
                     best = {"score": score, "state": {k: v.clone() for k, v in actor.state_dict().items()},
-                            "eval": ev, "steps": steps}
+                            "eval": ev, "steps": steps, "updates": updates}
                 bar.bar.write(f"[{agent}] {steps / 1e6:.2f} M steps, {wall():.0f} s: sim1 RMS red "
                               f"{np.round(ev['rms_red_pct'], 1).tolist()} %, worst PSD-peak red "
                               f"{ev['worst_psd_pct']:.1f} %", file=sys.stderr)

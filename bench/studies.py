@@ -76,6 +76,8 @@ def member_numbers(result: dict) -> dict:
     worse = (not n["stable"]) or any(v < -ENHANCEMENT_TOL_PCT for v in rms) or (
         n["worst_peak_pct"] is not None and n["worst_peak_pct"] < -ENHANCEMENT_TOL_PCT)
     n["enhanced"] = bool(worse)
+    # its own divergence guard fired (single cells only: a batched run's controller_info is the batch's)
+    n["diverged"] = bool((result.get("controller_info") or {}).get("diverged"))
     return n
 
 
@@ -319,7 +321,7 @@ def sim2real_doc(records: list, suite, command: str, commit: str) -> dict:
         if r["status"] != "ok":
             continue
         c = r["cell"]
-        n = cell_numbers(r["result"])
+        n = member_numbers(r["result"])
         peaks = {(p["sensor"], p["freq_hz"]): p["reduction_pct"] for p in r["result"]["psd_peaks"]}
         entry = {"label": c["controller"]["label"], "controller": base_name(c), "design_model": design_model(c),
                  "plant": c["plant"], "scenario": c["scenario"], "seed": c["seed"], "train_seed": c.get("train_seed"),
@@ -367,9 +369,14 @@ def sim2real_doc(records: list, suite, command: str, commit: str) -> dict:
 
 
 def _ratio(e: dict, ref: dict, key: str):
-    if not (e["stable"] and ref["stable"]) or e[key] is None or not ref[key]:
+    """e's reduction over ref's; None unless both loops are bounded and ref's reduction is > 0."""
+    if not (e["stable"] and ref["stable"]) or e[key] is None or ref[key] is None or ref[key] <= 0:
         return None
     return float(e[key] / ref[key])
+
+
+def _label(e: dict) -> str:
+    return f"`{e['label']}`" + (" (diverged: its guard switched the drives off)" if e.get("diverged") else "")
 
 
 def _rms_row(label: str, marker: str, rms, worst, extra=()) -> str:
@@ -392,7 +399,7 @@ def render_sim2real(doc: dict, suite, figures: dict) -> str:
     head = "| controller | source | d1 RMS % | d2 RMS % | d3 RMS % | d4 RMS % | worst peak % |"
     sep = "|---|---|---:|---:|---:|---:|---:|"
 
-    def measured(entries, model, label_fn=lambda e: f"`{e['label']}`"):
+    def measured(entries, model, label_fn=lambda e: _label(e)):
         out = []
         for e in entries:
             if e["design_model"] != model:
@@ -434,9 +441,9 @@ def render_sim2real(doc: dict, suite, figures: dict) -> str:
                     continue
                 pk = {p["sensor"]: p["reduction_pct"] for p in e["peaks"] if abs(p["freq_hz"] - 55) < 0.6}
                 if not e["stable"]:
-                    lines.append(f"| `{e['label']}` | `{model}` | measured ({EMULATED}) | unbounded |" + " |" * 7)
+                    lines.append(f"| {_label(e)} | `{model}` | measured ({EMULATED}) | unbounded |" + " |" * 7)
                     continue
-                lines.append(f"| `{e['label']}` | `{model}` | measured ({EMULATED}) | "
+                lines.append(f"| {_label(e)} | `{model}` | measured ({EMULATED}) | "
                              + " | ".join(_f(v) for v in e["rms_reduction_pct"]) + " | "
                              + " | ".join(_f(pk.get(s)) for s in (1, 2, 3, 4)) + " |")
         lines.append("")
@@ -450,12 +457,13 @@ def render_sim2real(doc: dict, suite, figures: dict) -> str:
                         x["controller"] == e["controller"] and x["design_model"] != "fir" for x in doc["rows"]["sim1"])):
                     vals = ["unbounded"] + [""] * 4 if not e["stable"] else \
                         [_f(v) for v in e["rms_reduction_pct"]] + [_f(e["worst_peak_pct"])]
-                    lines.append(f"| `{e['label']}` | `{model}` | " + " | ".join(vals) + " |")
+                    lines.append(f"| {_label(e)} | `{model}` | " + " | ".join(vals) + " |")
         lines.append("")
     if doc["recovery"]:
         lines += ["### (c) Does adding what the model lacked remove the failure?", "",
                   "Worst PSD-peak and mean RMS reduction (%) of the same controller designed on each model, on `rig`; "
-                  "*recovered*: the `ode-corrected` design's reduction as a fraction of the `fir` design's.", "",
+                  "*recovered*: the `ode-corrected` design's reduction as a fraction of the `fir` design's (n/a where the "
+                  "`fir` design does not reduce). A controller whose divergence guard fired drives nothing and scores 0.", "",
                   "| controller | scenario | peak: `fir` | `ode` | `ode-corrected` | recovered | RMS: `fir` | `ode` | "
                   "`ode-corrected` | recovered |", "|---|---|" + "---:|" * 8]
         for rc in doc["recovery"]:
