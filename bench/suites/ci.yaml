@@ -59,3 +59,8 @@ floors:
   - {controller: lqr, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: lqg, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: bound, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 95}
+  # the shipped policies (measured 2026-12-13, 10 s records: worst peak 94.8 / 91.9 / 95.2 %, mean RMS 82.1 / 82.0 / 82.3 %)
+  - {controller: ddpg, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
+  - {controller: td3, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
+  - {controller: sac, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
+  - {controller: ddpg, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 70}
