@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.leaderboard import _f, cell_numbers, commit_id, plant_group, psd_figure
-from plants.fileio import atomic_path, atomic_write_json, atomic_write_text
+from bench.leaderboard import _f, _plt, _save, cell_numbers, commit_id, plant_group, psd_figure
+from plants.fileio import atomic_write_json, atomic_write_text
 
 ENHANCEMENT_TOL_PCT = 0.1
 BAND_HZ = (50.0, 60.0)
@@ -238,20 +238,6 @@ def _unavailable_failed(doc: dict) -> list:
         out += [f"- `{f['controller']}` / `{f['plant']}` / `{f['scenario']}` / seed {f['seed']}: {f['error']}"
                 for f in doc["failed"]] + [""]
     return out
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png", metadata={"Software": None})
 
 
 def robustness_figure(doc: dict, suite, path: Path) -> bool:
