@@ -10,7 +10,8 @@ Keys (``--json``): the contract's ``plant_steps_per_s`` {"1","64","1024","8192"}
 ``fir`` plant, float32) and ``env_steps_per_s`` {"1","64","1024"} (the TorchRL env
 ``plants.envs.make_env("fir", B)``, one ``step_and_maybe_reset`` per step, TensorDict included; null
 with ``env_error`` when it cannot be built), and: ``plant_steps_per_cpu_s``,
-``plant_steps_per_s_float64``, ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
+``plant_steps_per_s_float64``, ``fir_blas_baseline_steps_per_s`` (the same step as one BLAS product,
+for comparison in the same run), ``fir_kernel`` (how batches are stepped), ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
 ``gym_env_steps_per_s`` (one ``avcbench/FIR-v0`` env), ``identify_ls_60s_s`` (least squares, all 20
 paths jointly, from one 60 s record) with its split, ``peak_memory_mb_b8192`` (tracemalloc peak while
 building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.evaluate("none", "fir",
@@ -84,6 +85,52 @@ def fir_rates(batches, dtype=np.float32, per_row: bool = False, seconds: float =
             plant = FIRPlant(nominal, batch_size=b, dtype=dtype)
         out[str(b)] = _rate(_cycle(plant, _drives(b, dtype)), b, seconds, repeats)
     return out
+
+
+def blas_baseline_rates(batches, dtype=np.float32, seconds: float = 0.3, repeats: int = 3) -> dict:
+    """{str(B): (wall, cpu)} of the best BLAS formulation of the same step, measured for comparison:
+    a time-major (rows, B) history, the new sample written as 5 rows, then one single-threaded GEMM
+    (4, 5N) @ (5N, B) over the contiguous window (the plant's implementation before the compiled kernel)."""
+    from plants.fir import load_fir_plant
+
+    w = load_fir_plant().weights
+    k = w.shape[-1] * 5
+    wt = np.ascontiguousarray(np.swapaxes(w, -1, -2).reshape(4, k), dtype=dtype)
+    out = {}
+    for b in batches:
+        buf = np.zeros((6 * k, b), dtype=dtype)
+        drives = _drives(b, dtype)
+        state = {"i": 0, "p": 5 * k}
+
+        def step(buf=buf, drives=drives, state=state):
+            p = state["p"] - 5
+            if p < 0:
+                buf[5 * k + 5:] = buf[:k - 5]
+                p = 5 * k
+            state["p"] = p
+            state["i"] = (state["i"] + 1) % len(drives)
+            buf[p:p + 5] = drives[state["i"]].T
+            return (wt @ buf[p:p + k]).T
+
+        out[str(b)] = _rate(step, b, seconds, repeats)
+    return out
+
+
+def fir_kernel_info() -> dict:
+    """How batches are stepped: block width, the batch from which the compiled kernel is used, threads."""
+    from plants import fir_kernel
+
+    info = {"block": fir_kernel.BLOCK, "compiled_from_batch": fir_kernel.PARALLEL_MIN_BATCH,
+            "threads_at_8192": fir_kernel.threads_for(8192)}
+    try:
+        import numba
+
+        from plants import _fir_numba  # noqa: F401  (sets the threading layer)
+
+        info.update(numba=numba.__version__, threading_layer=numba.config.THREADING_LAYER)
+    except ImportError as exc:  # pragma: no cover
+        info["numba"] = f"unavailable: {exc}"
+    return info
 
 
 def rig_rates(batches, seconds: float = 0.3, repeats: int = 3) -> dict:
@@ -257,6 +304,10 @@ def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=R
     r32 = fir_rates(plant_batches, np.float32, seconds=seconds, repeats=repeats)
     report["plant_steps_per_s"] = {b: v[0] for b, v in r32.items()}
     report["plant_steps_per_cpu_s"] = {b: v[1] for b, v in r32.items()}
+    report["fir_kernel"] = fir_kernel_info()
+    say("fir step, BLAS baseline")
+    report["fir_blas_baseline_steps_per_s"] = {b: v[0] for b, v in blas_baseline_rates(
+        [b for b in plant_batches if b > 1], np.float32, seconds=seconds, repeats=repeats).items()}
     say("fir plant, float64")
     report["plant_steps_per_s_float64"] = {b: v[0] for b, v in
                                            fir_rates(plant_batches, np.float64, seconds=seconds, repeats=repeats).items()}
@@ -294,6 +345,11 @@ def format_report(rep: dict) -> str:
     for b, v in rep["plant_steps_per_s"].items():
         lines.append(f"  B={b:>5}: {m(v):>9} | {m(rep['plant_steps_per_cpu_s'][b]):>9} | "
                      f"{m(rep['plant_steps_per_s_float64'][b]):>9}")
+    if "fir_blas_baseline_steps_per_s" in rep:
+        lines.append("fir step, BLAS baseline (same run): " + ", ".join(
+            f"B={b} {m(v)}" for b, v in rep["fir_blas_baseline_steps_per_s"].items()))
+    if "fir_kernel" in rep:
+        lines.append("fir batch kernel: " + ", ".join(f"{k} {v}" for k, v in rep["fir_kernel"].items()))
     lines.append("fir per-row weights: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["fir_per_row_steps_per_s"].items()))
     lines.append("rig: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["rig_steps_per_s"].items()))
     lines.append("TorchRL env: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["env_steps_per_s"].items())

@@ -20,9 +20,10 @@ scenario's filter (4th-order Butterworth band-pass, scaled to the scenario's RMS
 with per-row filter state, so long episodes cost O(1) per step. Option ``random_tones=K`` adds K sines
 per row at frequencies drawn uniformly in the scenario's band (``tone_amp_v`` range), redrawn at reset.
 
-Plants: ``fir``, ``fir:PATH`` and ``perturbed:*`` are stepped in torch (float32, one matrix product per
-step; ``perturbed:TIER`` draws a different member per row at every reset of that row); ``ode``,
-``ode-corrected`` and ``rig`` are stepped by their numpy implementation.
+Plants: ``fir``, ``fir:PATH`` and ``perturbed:*`` are stepped by the env's own float32 ``FIRPlant``
+(its compiled batch kernel, ``plants.fir_kernel``; sensors are handed to torch without a copy;
+``perturbed:TIER`` draws a different member per row at every reset of that row); ``ode``,
+``ode-corrected`` and ``rig`` are stepped by their numpy implementation (float64).
 """
 from __future__ import annotations
 
@@ -179,17 +180,27 @@ class VibrationEnv(EnvBase):
         self.fs_hz = float(self.plant.fs_hz)
         self._dtype = dtype
         self._b = b
-        self._torch_fir = hasattr(self.plant, "weights") and hasattr(self.plant, "taps")
+        self._is_fir = hasattr(self.plant, "weights") and hasattr(self.plant, "taps")
         self._redraw_members = self.kind == "perturbed" and self._plant_args.get("seed") is None
-        if self._torch_fir:
+        if self._is_fir:
+            from plants.fir import FIRPlant
+
             self._taps = int(self.plant.taps)
-            self._set_weights(torch.as_tensor(self.plant.weights, dtype=torch.float64))
-            self._hist = torch.zeros(b, 2 * self._taps * 5, dtype=dtype)
-            self._s.pos = 0
+            w = np.asarray(self.plant.weights)
+            if self._redraw_members and w.ndim == 3:
+                w = np.repeat(w[None], b, axis=0)
+            # the env's own float32 (or float64) copy of the plant; its compiled batch kernel steps it
+            self._fir = FIRPlant(w, batch_size=b if w.ndim == 3 else None,
+                                 dtype=np.float64 if dtype == torch.float64 else np.float32, name=self.plant.name)
+            self._drive = np.zeros((b, 5), dtype=self._fir.dtype)
         self._exc = _Exciter(self.scenario, b, self.fs_hz, random_tones, tuple(tone_amp_v))
-        self._s.obs = torch.zeros(b, OBS_DIM, dtype=dtype)
-        self._s.steps = torch.zeros(b, dtype=torch.int64)
-        self._drive64 = np.zeros((b, 5))
+        # per-step state in numpy (cheaper small ops than torch); a returned tensor shares memory with
+        # the array it came from, so these arrays are replaced, never written in place, once returned
+        self._np_dtype = np.float64 if dtype == torch.float64 else np.float32
+        self._s.obs = np.zeros((b, OBS_DIM), dtype=self._np_dtype)
+        self._s.steps = np.zeros((b, 1), dtype=np.int64)
+        if not self._is_fir:
+            self._drive = np.zeros((b, 5))
         self._make_specs()
         self.set_seed(seed)
 
@@ -209,15 +220,6 @@ class VibrationEnv(EnvBase):
             shape=b)
 
     # -- plant ------------------------------------------------------------------------------
-    def _set_weights(self, w: torch.Tensor) -> None:
-        """w: (4, 5, N) shared or (B, 4, 5, N) per row -> flat (.., N*5, 4) matching the history layout."""
-        n = w.shape[-1]
-        # build explicitly: row index k*5 + i, column o  <- w[.., o, i, k]
-        wf = w.permute(*range(w.ndim - 3), w.ndim - 1, w.ndim - 2, w.ndim - 3).reshape(*w.shape[:-3], n * 5, 4)
-        self._shared = w.ndim == 3
-        # stored transposed, (.., 4, N*5): F.linear(win, wT) is the fastest skinny product on CPU
-        self._wT = wf.transpose(-1, -2).to(self._dtype).contiguous()
-
     def _redraw(self, rows: np.ndarray) -> None:
         """perturbed:TIER: a fresh member for each row in ``rows`` (member seeds drawn from the env rng)."""
         from plants.fir import load_fir_plant
@@ -227,9 +229,8 @@ class VibrationEnv(EnvBase):
             self._nominal = load_fir_plant().weights
         tier = self._plant_args["tier"]
         seeds = self._rng.integers(0, 2**31 - 1, rows.size)
-        for r, s in zip(rows, seeds):
-            w = torch.as_tensor(perturb_weights(self._nominal, tier, int(s)))
-            self._wT[r] = w.permute(2, 1, 0).reshape(self._taps * 5, 4).t().to(self._dtype)
+        members = np.stack([perturb_weights(self._nominal, tier, int(sd)) for sd in seeds])
+        self._fir.set_rows(rows, weights=members)
 
     def _preroll(self, rows: np.ndarray, x0_past: np.ndarray) -> None:
         """FIR rows start in the steady state of the running exciter (actuators off so far): the drive
@@ -239,35 +240,26 @@ class VibrationEnv(EnvBase):
         from numpy.lib.stride_tricks import sliding_window_view
 
         n, h = self._taps, HISTORY
-        w = self._wT.numpy() if self._shared else self._wT[torch.as_tensor(rows)].numpy()
-        w0 = w[..., 0::5].astype(np.float64)  # (4, N) or (R, 4, N): exciter taps
-        if w0.ndim == 2:
-            w0 = np.broadcast_to(w0, (rows.size, *w0.shape))
+        w0 = self._fir.weights[..., 0, :]  # exciter taps (4, N) or (B, 4, N)
+        w0 = np.broadcast_to(w0, (rows.size, *w0.shape)) if w0.ndim == 2 else w0[rows]
         sw = sliding_window_view(x0_past, n, axis=1)[:, 1:]  # (R, H, N): windows ending at the last H samples
         y = np.einsum("rsi,roi->rso", sw, w0[:, :, ::-1])  # (R, H, 4), oldest first
-        ridx = torch.as_tensor(rows)
-        self._s.obs[ridx] = torch.from_numpy(np.ascontiguousarray(y[:, ::-1].reshape(rows.size, h * 4))).to(self._dtype)
-        hist = torch.zeros(rows.size, 2 * n * 5, dtype=self._dtype)
-        idx = (self._s.pos + np.arange(n)) % n  # ring slot of lag k
-        lag_x0 = torch.from_numpy(np.ascontiguousarray(x0_past[:, ::-1][:, :n])).to(self._dtype)  # lag 0..N-1
-        hist[:, torch.as_tensor(idx * 5)] = lag_x0
-        hist[:, torch.as_tensor((idx + n) * 5)] = lag_x0
-        self._hist[ridx] = hist
+        self._s.obs[rows] = y[:, ::-1].reshape(rows.size, h * 4)
+        hist = np.zeros((rows.size, n * 5))
+        hist[:, 0::5] = x0_past[:, ::-1][:, :n]  # x0 at lags 0..N-1, newest first; actuators off
+        self._fir.set_rows(rows, window=hist)
 
-    def _plant_step(self, drive: torch.Tensor) -> torch.Tensor:
-        """drive (B, 5) V -> sensors (B, 4) V (the env dtype)."""
-        if self._torch_fir:
-            n5 = self._taps * 5
-            self._s.pos = (self._s.pos - 1) % self._taps
-            p = self._s.pos * 5
-            self._hist[:, p:p + 5] = drive
-            self._hist[:, p + n5:p + n5 + 5] = drive
-            win = self._hist[:, p:p + n5]
-            if self._shared:
-                return torch.nn.functional.linear(win, self._wT)
-            return torch.bmm(self._wT, win.unsqueeze(-1)).squeeze(-1)
-        y = self.plant.step(drive.to(torch.float64).numpy())
-        return torch.from_numpy(np.asarray(y)).to(self._dtype)
+    def _plant_step(self, drive: np.ndarray) -> np.ndarray:
+        """drive (B, 5) V -> sensors (B, 4) V (a new array of the env's dtype)."""
+        if self._is_fir:
+            return self._fir.step(drive)
+        return np.asarray(self.plant.step(drive.astype(np.float64, copy=False)), dtype=self._np_dtype)
+
+    def _td(self, entries: dict) -> TensorDictBase:
+        # TensorDict._new_unsafe skips per-entry validation (shapes are right by construction), as
+        # torchrl's own GymLikeEnv does; on the env's device, EnvBase's .to(device) is then a no-op
+        return TensorDict._new_unsafe({k: torch.from_numpy(v) for k, v in entries.items()},
+                                      batch_size=self.batch_size, device=self.device)
 
     # -- EnvBase ----------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
@@ -277,40 +269,44 @@ class VibrationEnv(EnvBase):
         mask = np.ones(self._b, bool) if mask_t is None else mask_t.numpy().astype(bool)
         rows = np.flatnonzero(mask)
         if rows.size:
-            ridx = torch.as_tensor(rows)
-            self._s.steps[ridx] = 0
-            if self._torch_fir:
+            self._s.obs = self._s.obs.copy()  # the last step's observation was handed out: copy on write
+            self._s.steps = self._s.steps.copy()
+            self._s.steps[rows] = 0
+            if self._is_fir:
                 if self._redraw_members:
                     self._redraw(rows)
                 self._preroll(rows, self._exc.reset(mask, self._rng, self._taps + HISTORY))
             else:
                 self.plant.reset(mask)
                 self._exc.reset(mask, self._rng)
-                self._s.obs[ridx] = 0
-        false = torch.zeros(self._b, 1, dtype=torch.bool)
-        return TensorDict({"observation": self._s.obs.clone(), "step_count": self._s.steps.unsqueeze(-1).clone(),
-                           "done": false, "terminated": false.clone(), "truncated": false.clone()},
-                          batch_size=self.batch_size)
+                self._s.obs[rows] = 0
+        false = np.zeros((self._b, 1), dtype=bool)
+        return self._td({"observation": self._s.obs.copy(), "step_count": self._s.steps.copy(),
+                         "done": false, "terminated": false.copy(), "truncated": false.copy()})
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         act = tensordict.get("action")
         if act.shape != (self._b, N_ACTUATORS):
             raise BadInput(f"action must have shape ({self._b}, {N_ACTUATORS}), got {tuple(act.shape)}")
-        if not bool(torch.isfinite(act).all()):
-            bad = int((~torch.isfinite(act)).any(-1).nonzero()[0, 0])
+        a = act.detach().numpy()
+        if not np.isfinite(a).all():
+            bad = int(np.flatnonzero(~np.isfinite(a).all(-1))[0])
             raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
-        drive = torch.empty(self._b, 5, dtype=self._dtype)
-        drive[:, 0] = torch.from_numpy(self._exc.next())
-        drive[:, 1:] = act.clamp(-DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        drive = self._drive
+        drive[:, 0] = self._exc.next()
+        np.clip(a, -DRIVE_LIMIT_V, DRIVE_LIMIT_V, out=drive[:, 1:])
         y = self._plant_step(drive)
-        obs = torch.cat([y, self._s.obs[:, :-N_SENSORS]], dim=1)
+        obs = np.empty_like(self._s.obs)
+        obs[:, :N_SENSORS] = y
+        obs[:, N_SENSORS:] = self._s.obs[:, :-N_SENSORS]
         self._s.obs = obs
-        reward = -(y * y).sum(-1, keepdim=True)
-        self._s.steps += 1
-        trunc = (self._s.steps >= self.max_steps).unsqueeze(-1)
-        return TensorDict({"observation": obs, "step_count": self._s.steps.unsqueeze(-1).clone(), "reward": reward,
-                           "done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()},
-                          batch_size=self.batch_size)
+        reward = np.einsum("bi,bi->b", y, y)[:, None]
+        np.negative(reward, out=reward)
+        steps = self._s.steps + 1
+        self._s.steps = steps
+        trunc = steps >= self.max_steps
+        return self._td({"observation": obs, "step_count": steps, "reward": reward,
+                         "done": trunc, "terminated": np.zeros_like(trunc), "truncated": trunc.copy()})
 
     def _set_seed(self, seed: int | None):
         seed = 0 if seed is None else int(seed)

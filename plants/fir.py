@@ -5,17 +5,15 @@ Weights have shape (4 outputs, 5 inputs, N taps) for one plant shared by the bat
 are volts as recorded on the rig. A plant file (``avcbench identify --out``) is an ``.npz`` holding
 ``weights`` (4, 5, N), ``fs_hz``, ``method`` and ``note`` (the command that made it).
 
-Stepping keeps a time-major history of the drives, newest first: a buffer of ``RING_TAPS * N`` samples
-x ``5`` inputs rows by B columns (``_buf``, shape (R*5, B)). Each step writes one new sample (5 rows)
-just above the current window and moves the window up by one sample, so the last N samples are always
-one contiguous block of 5N rows; when the window reaches the top of the buffer the newest N-1 samples
-are copied to the bottom (once every R-N+1 steps). The outputs are then one matrix product
-(4, 5N) @ (5N, B) for shared weights, or one per-column contraction for per-row weights. The product
-is split into column chunks small enough (``_chunks``) that OpenBLAS runs each on one thread:
-on a shared 2-core machine its multi-threaded path for these skinny products was 10-30x slower than
-one thread (measured; see ``bench/perf.py``). A single plant (B = 1) keeps a 1-D history and uses
-one matrix-vector product. Numerics are those of the direct convolution sum (the
-tests compare stepping with ``np.convolve`` per path to 1e-12).
+Stepping keeps a time-major history of the drives, newest first: ``RING_TAPS * N`` samples x 5 inputs
+rows, the window of the last N samples always one contiguous block of 5N rows. Each step writes one
+new sample just above the current window and moves the window up by one sample; when the window
+reaches the top of the buffer the newest N-1 samples are copied to the bottom (once every R-N+1 steps).
+A single plant (B = 1) keeps a 1-D history and uses one numpy matrix-vector product; a batch keeps
+one of the histories of ``plants.fir_kernel``: one BLAS product per step below 512 rows, a compiled
+kernel on column blocks from there (``avcbench perf`` measures both in the same run). Numerics are those of the direct convolution sum, in the same
+order for every batch layout and thread count (the tests compare stepping with ``np.convolve`` per
+path to 1e-12, and batched with single-plant stepping).
 """
 from __future__ import annotations
 
@@ -29,7 +27,6 @@ from plants.errors import BadInput
 DATA_DIR = Path(__file__).resolve().parent / "data"
 SHIPPED_PLANT = DATA_DIR / "fir_plant.npz"
 RING_TAPS = 6  # history buffer length in filter lengths (one block copy every 5N+1 steps)
-_OPENBLAS_SINGLE_THREAD_MNK = 4 * 65536  # OpenBLAS gemm runs one thread at or below this m*n*k
 _SIMULATE_ROWS_ELEMENTS = 1 << 20  # simulate(): batch rows per FFT block x FFT length
 
 
@@ -60,68 +57,82 @@ class FIRPlant(Plant):
         self._k = k = n * N_INPUTS  # rows of one window: index lag*5 + input
         # (.., 4, 5, N) -> (.., 4, N*5) with column index lag*5 + i matching the history layout
         wt = np.swapaxes(w, -1, -2).reshape(*w.shape[:-2], k)  # (.., 4, 5N)
-        if shared:
-            self._wt = np.ascontiguousarray(wt, dtype=self.dtype)                        # (4, 5N)
-        else:
-            self._wt = np.ascontiguousarray(np.moveaxis(wt, 0, -1).swapaxes(0, 1), dtype=self.dtype)  # (5N, 4, B)
-        # one-thread OpenBLAS: m*n*k of each product at most 4 * 65536 (its multi-thread threshold)
-        cols = max(8, _OPENBLAS_SINGLE_THREAD_MNK // (N_OUTPUTS * k))
-        self._chunks = [slice(c, min(c + cols, b)) for c in range(0, b, cols)]
         self._rows = RING_TAPS * n * N_INPUTS
-        self._buf = np.zeros((self._rows, b), dtype=self.dtype)
-        self._p = self._rows - k  # row of the newest sample; the window is _buf[_p:_p + 5N]
-        # one plant: a 1-D history and one matrix-vector product (fewer numpy calls per step)
-        self._col = self._buf[:, 0] if b == 1 else None
-        self._wt1 = (np.ascontiguousarray(self._wt if shared else self._wt[:, :, 0].T) if b == 1 else None)
+        self._p = self._rows - k  # row of the newest sample; the window is rows _p .. _p + 5N
+        if b == 1:
+            # one plant: a 1-D history and one matrix-vector product (fewer numpy calls per step)
+            self._col = np.zeros(self._rows, dtype=self.dtype)
+            self._wt1 = np.ascontiguousarray(wt if shared else wt[0], dtype=self.dtype)
+            self._hist = None
+        else:
+            from plants.fir_kernel import make_history
+
+            self._col = None
+            self._hist = make_history(b, self._rows, wt, shared, self.dtype)
 
     # -- stepping ----------------------------------------------------------------------------
     def reset(self, mask=None) -> None:
         if mask is None:
-            self._buf[:] = 0
-        else:
-            mask = np.asarray(mask)
-            self._buf[:, mask.reshape(-1) if mask.dtype == bool else mask] = 0
+            self._hist.clear() if self._hist is not None else self._col.fill(0)
+            return
+        mask = np.asarray(mask).reshape(-1)
+        rows = np.flatnonzero(mask) if mask.dtype == bool else mask
+        if self._hist is not None:
+            self._hist.clear(rows)
+        elif rows.size:
+            self._col[:] = 0
 
     def window(self) -> np.ndarray:
-        """(B, N*5) view of the drive history, newest first: [x0..x4 at lag 0, x0..x4 at lag 1, ...]."""
-        return self._buf[self._p:self._p + self._k].T
+        """(B, N*5) drive history, newest first: [x0..x4 at lag 0, x0..x4 at lag 1, ...]."""
+        if self._hist is None:
+            return self._col[self._p:self._p + self._k][None]
+        return self._hist.window(self._p)
+
+    def set_rows(self, rows, window=None, weights=None) -> None:
+        """Overwrite batch rows ``rows`` (R,): their drive history with ``window`` (R, N*5), newest
+        first as ``window()``, and/or (per-row plants) their taps with ``weights`` (R, 4, 5, N)."""
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if window is not None:
+            win = np.asarray(window, dtype=self.dtype).reshape(rows.size, self._k)
+            if self._hist is not None:
+                self._hist.set_window(self._p, rows, win)
+            elif rows.size:
+                self._col[self._p:self._p + self._k] = win[-1]
+        if weights is not None:
+            if self.shared:
+                raise ValueError("set_rows(weights=...) needs a plant with per-row weights")
+            w = np.asarray(weights, dtype=np.float64).reshape(rows.size, N_OUTPUTS, N_INPUTS, self.taps)
+            self.weights[rows] = w
+            wt = np.swapaxes(w, -1, -2).reshape(rows.size, N_OUTPUTS, self._k)
+            if self._hist is not None:
+                self._hist.set_weights(rows, wt)
+            elif rows.size:
+                self._wt1[:] = wt[-1]
 
     def _wrap(self) -> int:
         """Copy the newest N-1 samples to the bottom of the buffer; return the new write row."""
         keep = self._k - N_INPUTS
-        self._buf[self._rows - keep:] = self._buf[:keep]
+        if self._hist is None:
+            self._col[self._rows - keep:] = self._col[:keep]
+        else:
+            self._hist.copy_rows(self._rows - keep, 0, keep)
         return self._rows - keep - N_INPUTS
 
     def step(self, drive_v: np.ndarray) -> np.ndarray:
         """Apply drives x0..x4 (B, 5) V for one sample; return sensors d1..d4 (B, 4) V (a new array;
-        for B > 1 its memory is column-major, i.e. the transpose of a (4, B) array)."""
+        its memory may be column-major)."""
         d = np.asarray(drive_v)
-        if self._col is not None:
-            p = self._p - N_INPUTS
-            if p < 0:
-                p = self._wrap()
-            col = self._col
-            col[p:p + N_INPUTS] = d.reshape(N_INPUTS)  # raises on a wrong size
-            self._p = p
-            return np.dot(self._wt1, col[p:p + self._k])[None]
-        if d.shape != (self.batch_size, N_INPUTS):
-            d = d.reshape(self.batch_size, N_INPUTS)
         p = self._p - N_INPUTS
         if p < 0:
             p = self._wrap()
         self._p = p
-        buf = self._buf
-        buf[p:p + N_INPUTS] = d.T
-        win = buf[p:p + self._k]
-        if not self.shared:
-            return np.einsum("kb,kob->ob", win, self._wt).T
-        if len(self._chunks) == 1:
-            return (self._wt @ win).T
-        out = np.empty((N_OUTPUTS, self.batch_size), dtype=self.dtype)
-        wt = self._wt
-        for sl in self._chunks:
-            np.matmul(wt, win[:, sl], out=out[:, sl])
-        return out.T
+        if self._hist is None:
+            col = self._col
+            col[p:p + N_INPUTS] = d.reshape(N_INPUTS)  # raises on a wrong size
+            return np.dot(self._wt1, col[p:p + self._k])[None]
+        if d.shape != (self.batch_size, N_INPUTS):
+            d = d.reshape(self.batch_size, N_INPUTS)
+        return self._hist.step(p, d)
 
     def simulate(self, drive_v: np.ndarray) -> np.ndarray:
         """Open-loop run from the current state by FFT convolution (exact to rounding, fast).
@@ -145,9 +156,8 @@ class FIRPlant(Plant):
                 yf = np.einsum("bfi,boif->bfo", xf, np.fft.rfft(self.weights[r:r + rows], n=nfft, axis=-1))
             out[r:r + rows] = np.fft.irfft(yf, n=nfft, axis=1)[:, n:n + t]
         # advance the state as if stepped: the newest N samples, newest first, at the top
-        hist = full[:, -n:][:, ::-1].reshape(b, k)
         self._p = self._rows - k
-        self._buf[self._p:] = hist.T
+        self.set_rows(np.arange(b), window=full[:, -n:][:, ::-1].reshape(b, k))
         return out
 
     # -- analysis ----------------------------------------------------------------------------

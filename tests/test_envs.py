@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from plants.envs import OBS_DIM, make_env
@@ -111,15 +112,28 @@ def test_nan_action_is_refused_and_leaves_the_state_alone():
     td["action"] = torch.tensor([[0.0, 0, 0, 0], [float("nan"), 0, 0, 0]])
     with pytest.raises(BadInput, match="NaN"):
         env.step(td)
-    assert torch.equal(env._s.obs, obs)
+    assert torch.equal(torch.from_numpy(env._s.obs), obs)
+
+
+def test_a_partial_reset_leaves_the_observations_already_handed_out_unchanged():
+    env = make_env("fir", batch_size=3, seed=1)
+    td = env.reset()
+    td["action"] = torch.zeros(3, 4)
+    for _ in range(5):
+        td = env.step(td)["next"]
+        td["action"] = torch.zeros(3, 4)
+    last = td["observation"]
+    kept = last.clone()
+    env.reset(TensorDict({"_reset": torch.tensor([[False], [True], [False]])}, batch_size=[3]))
+    assert torch.equal(last, kept)  # the terminal observation a replay buffer holds must not change
 
 
 def test_perturbed_tier_draws_a_member_per_row_and_redraws_at_reset():
     env = make_env("perturbed:medium", batch_size=2, seed=0)
-    w0 = env._wT.clone()
-    assert not torch.allclose(w0[0], w0[1])
+    w0 = env._fir.weights.copy()  # (2, 4, 5, N): the members the rows are stepped with
+    assert w0.shape[0] == 2 and not np.allclose(w0[0], w0[1])
     env.reset()
-    assert not torch.allclose(env._wT, w0)
+    assert not np.allclose(env._fir.weights, w0)
 
 
 def test_unknown_option_and_bad_names_are_bad_input():

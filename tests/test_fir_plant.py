@@ -31,7 +31,7 @@ def shipped():
 T = 3 * RING_TAPS * 50 + 17
 
 
-@pytest.mark.parametrize("batch", [1, 3, 700])  # 700 rows: the product is split in column chunks
+@pytest.mark.parametrize("batch", [1, 3, 700])  # 700 rows: the compiled kernel, 44 column blocks (the last one partial)
 def test_stepping_equals_np_convolve_per_path_shared_weights(shipped, batch):
     drive = np.random.default_rng(batch).uniform(-1, 1, (batch, T, 5))
     y = step_all(FIRPlant(shipped, batch_size=batch), drive)
@@ -41,7 +41,7 @@ def test_stepping_equals_np_convolve_per_path_shared_weights(shipped, batch):
         np.testing.assert_allclose(y[-1:], convolve_reference(shipped, drive[-1:]), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("batch", [1, 4])
+@pytest.mark.parametrize("batch", [1, 4, 37, 520])  # 520: the compiled kernel
 def test_stepping_equals_np_convolve_per_path_per_row_weights(shipped, batch):
     rng = np.random.default_rng(10 + batch)
     w = shipped[None] * rng.uniform(0.5, 1.5, (batch, 4, 5, 1)) + 0.01 * rng.standard_normal((batch, 4, 5, 50))
@@ -49,6 +49,36 @@ def test_stepping_equals_np_convolve_per_path_per_row_weights(shipped, batch):
     y = step_all(FIRPlant(w), drive)
     np.testing.assert_allclose(y, convolve_reference(w, drive), rtol=0, atol=1e-12)
     assert not np.allclose(y[0], step_all(FIRPlant(w[:1] * 0 + shipped), drive[:1])[0]), "rows use their own weights"
+
+
+@pytest.mark.parametrize("per_row", [False, True])
+def test_compiled_kernel_is_bit_identical_for_any_thread_count_and_row_position(shipped, per_row, monkeypatch):
+    """Row r of a batch of 600 (compiled kernel) gives exactly what it gives in a batch of 16 rows, on 1
+    or 2 threads, and the single-plant result to float32 rounding."""
+    import numba
+
+    from plants import fir_kernel
+
+    monkeypatch.setattr(fir_kernel, "COMPILED_FROM_BATCH", 1)  # the compiled kernel for every batch size
+    rng = np.random.default_rng(7)
+    w = shipped[None] * rng.uniform(0.5, 1.5, (600, 4, 5, 1)) if per_row else shipped
+    drive = rng.uniform(-1, 1, (600, 400, 5)).astype(np.float32)
+
+    def run(rows, threads):
+        plant = FIRPlant(w[rows] if per_row else shipped, batch_size=None if per_row else len(rows),
+                         dtype=np.float32)
+        assert isinstance(plant._hist, fir_kernel.BlockedHistory)
+        plant._hist.threads = threads
+        return step_all(plant, drive[rows])
+
+    every = np.arange(600)
+    one, two = run(every, 1), run(every, min(2, numba.config.NUMBA_NUM_THREADS))
+    np.testing.assert_array_equal(one, two)
+    some = np.array([599, 17, 0] + list(range(100, 113)))  # another batch, other positions
+    np.testing.assert_array_equal(run(some, 1), one[some])
+    for r in (0, 17, 599):
+        single = step_all(FIRPlant(w[r] if per_row else shipped, dtype=np.float32), drive[r:r + 1])[0]
+        np.testing.assert_allclose(single, one[r], rtol=0, atol=1e-6)
 
 
 def test_float32_stepping_matches_float64_to_single_precision(shipped):
