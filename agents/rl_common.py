@@ -87,6 +87,13 @@ class CommonConfig:
     would amplify 6-21x near DC."""
     max_wall_s: float = 0.0
     """Stop after this many seconds of training wall time (0: no limit; the budget is total_steps)."""
+    select_plant: str = ""
+    """Robust selection: "" (default) scores the periodic evaluation on ``eval_plant`` only; a plant
+    name (e.g. "perturbed:medium") also evaluates ``select_members`` members of it (exciter and member
+    seeds 1000+, never the robustness study's 0..31) and scores min(worst cell on ``eval_plant``, worst
+    cell of the worst member)."""
+    select_members: int = 8
+    """Robust selection: members of ``select_plant`` per periodic evaluation."""
 
 
 @dataclass
@@ -130,6 +137,13 @@ class OffPolicyConfig(CommonConfig):
     "fxlms-fb", built by ``agents.registry.make_controller`` on the ``fir`` model): the actor is first
     warm-started by behaviour cloning from that controller's actions on ``plant`` under ``scenario``
     (``behaviour_clone``), then fine-tuned by the RL agent. The provenance records the variant."""
+    bc_teacher_options: dict = field(default_factory=dict)
+    """Behaviour cloning: design options of the teacher (``DesignContext.options``), e.g.
+    {"sensor_noise_v": 0.1, "effort_weight": 0.3}: a less aggressive, more robust LQG (see
+    agents/policies/README.md for how the robust policies' teacher was chosen)."""
+    bc_plant: str = ""
+    """Behaviour cloning: plant the teacher runs on to make the data ("": ``plant``). Cloning a robust
+    LQG on ``perturbed:TIER`` data gave loop-unstable clones; on ``fir`` data the clone works."""
     bc_rows: int = 32
     """Behaviour cloning: plant rows (exciter realisations) per data round."""
     bc_steps: int = 4000
@@ -204,8 +218,10 @@ def warm_start(cfg, resume: bool, log=None) -> tuple[dict | None, dict, float]:
         return None, {}, 0.0
     actor = make_actor(cfg)
     bc = behaviour_clone(actor, cfg, log)
-    return actor.state_dict(), {"variant": f"behaviour-cloned from {cfg.bc_teacher!r} (fir model, "
-                                           f"{cfg.scenario} exciter), then fine-tuned by RL", "bc": bc}, bc["wall_s"]
+    opts = getattr(cfg, "bc_teacher_options", {}) or {}
+    teacher = cfg.bc_teacher + (f" {opts}" if opts else "")
+    return actor.state_dict(), {"variant": f"behaviour-cloned from {teacher!r} (fir model, {cfg.scenario} "
+                                           f"exciter, on {getattr(cfg, 'bc_plant', '') or cfg.plant}), then fine-tuned by RL on {cfg.plant}", "bc": bc}, bc["wall_s"]
 
 
 def make_actor(cfg: CommonConfig, init_state: dict | None = None) -> ActorMLP:
@@ -343,7 +359,8 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
     segments, 50 % overlap; peak = max within +-0.5 Hz of each tone (or of the 50-60 Hz band).
 
     Returns {"rms_red_pct": (4,) median over seeds, "psd_red_pct": (4, T) median, "worst_psd_pct",
-    "worst_rms_pct", "stable"}."""
+    "worst_rms_pct" (worst cells of the medians), "worst_member_psd_pct", "worst_member_rms_pct" (worst
+    cell of any row), "stable"}. ``perturbed:TIER`` plants: row r is member seed + r."""
     from scipy.signal import welch
 
     from plants.registry import make_plant
@@ -392,7 +409,9 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
     psd_red = np.stack(red, -1)  # (batch, 4, T)
     med_rms, med_psd = np.median(rms_red, 0), np.median(psd_red, 0)
     return {"rms_red_pct": med_rms.tolist(), "psd_red_pct": med_psd.tolist(),
-            "worst_psd_pct": float(med_psd.min()), "worst_rms_pct": float(med_rms.min()), "stable": stable}
+            "worst_psd_pct": float(med_psd.min()), "worst_rms_pct": float(med_rms.min()),
+            "worst_member_psd_pct": float(psd_red.min()), "worst_member_rms_pct": float(rms_red.min()),
+            "stable": stable}
 
 
 
@@ -476,15 +495,16 @@ def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = No
 
     log = log or (lambda m: print(m, file=sys.stderr))
     t0 = time.perf_counter()
-    ctx = DesignContext(model="fir", plant=cfg.plant, scenario=cfg.scenario, batch_size=cfg.bc_rows,
-                        seed=5000 + cfg.seed)
+    bc_plant = getattr(cfg, "bc_plant", "") or cfg.plant
+    ctx = DesignContext(model="fir", plant=bc_plant, scenario=cfg.scenario, batch_size=cfg.bc_rows,
+                        seed=5000 + cfg.seed, options=dict(getattr(cfg, "bc_teacher_options", {}) or {}))
     teacher = make_controller(cfg.bc_teacher, ctx)
     params = [p for n, p in actor.named_parameters() if cfg.actor_bias or not n.endswith("bias")]
     opt = torch.optim.Adam(params, lr=cfg.bc_lr)
     gen = torch.Generator().manual_seed(cfg.seed + 4242)
     obs_all, lab_all, rounds = [], [], []
     for rnd in range(1 + int(cfg.bc_dagger_rounds)):
-        o, l = teacher_rollout(teacher, cfg.plant, cfg.scenario, cfg.bc_rows, cfg.bc_steps,
+        o, l = teacher_rollout(teacher, bc_plant, cfg.scenario, cfg.bc_rows, cfg.bc_steps,
                                5000 + cfg.seed + 100 * rnd, student=(actor.eval() if rnd else None),
                                probe_v=cfg.bc_probe_v)
         actor.train()
@@ -519,7 +539,8 @@ def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = No
     ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
     log(f"[bc {cfg.bc_teacher}] cloned actor on sim1: RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
         f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %")
-    return {"teacher": cfg.bc_teacher, "teacher_model": "fir", "scenario": cfg.scenario, "rounds": rounds,
+    return {"teacher": cfg.bc_teacher, "teacher_options": dict(ctx.options), "teacher_model": "fir",
+            "plant": bc_plant, "scenario": cfg.scenario, "rounds": rounds,
             "wall_s": round(time.perf_counter() - t0, 1), "sim1_quick_eval": ev}
 
 # -- checkpoints --------------------------------------------------------------------------------
@@ -765,7 +786,9 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         warm = getattr(cfg, "critic_warmup_updates", 0)
         sel_upd = best.get("updates", 0) if state is not None else updates
         prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else
-                          f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"),
+                          (f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps" if not
+                           getattr(cfg, "select_plant", "") else f"best min(fir sim1 worst PSD-peak, worst member "
+                           f"of {cfg.select_members} {cfg.select_plant} members 1000+) at {best['steps']} plant-steps")),
                           updates_at_selection=int(sel_upd), actor_moved_by_rl=bool(sel_upd > warm),
                           selected_eval=best["eval"] if state is not None else (evals[-1][1] if evals else None),
                           time_to_threshold=time_to_threshold, **parts.get("provenance", {}))
@@ -804,19 +827,25 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                 next_eval += cfg.eval_every_steps
                 actor.eval()
                 ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
+                if getattr(cfg, "select_plant", ""):
+                    ev["select"] = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds,
+                                              batch=int(cfg.select_members))
                 actor.train()
                 evals.append((steps, ev))
                 curve.add(plant_steps=steps, wall_s=round(wall(), 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
                           sim1_worst_rms_pct=ev["worst_rms_pct"])
-                score = ev["worst_psd_pct"] if ev["stable"] and min(ev["rms_red_pct"]) > 0 else -math.inf
+                score = selection_score(ev)
                 if time_to_threshold is None and ev["stable"] and ev["worst_psd_pct"] >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
                     time_to_threshold = {"wall_s": round(wall(), 1), "plant_steps": steps}
                 if score > best["score"]:
                     best = {"score": score, "state": {k: v.clone() for k, v in actor.state_dict().items()},
                             "eval": ev, "steps": steps, "updates": updates}
+                sel = ev.get("select")
                 bar.bar.write(f"[{agent}] {steps / 1e6:.2f} M steps, {wall():.0f} s: sim1 RMS red "
                               f"{np.round(ev['rms_red_pct'], 1).tolist()} %, worst PSD-peak red "
-                              f"{ev['worst_psd_pct']:.1f} %", file=sys.stderr)
+                              f"{ev['worst_psd_pct']:.1f} %" + ("" if sel is None else
+                              f"; {cfg.select_plant} worst member: PSD-peak {sel['worst_member_psd_pct']:.1f} %, "
+                              f"RMS {sel['worst_member_rms_pct']:.1f} %"), file=sys.stderr)
                 if rr is not None:
                     rr.log("eval/sim1_worst_psd_pct", rr.Scalars(ev["worst_psd_pct"]))
             if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
@@ -832,6 +861,24 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
             "updates_per_s": updates / max(wall(), 1e-9), "reward_scale": scale,
             "time_to_threshold": time_to_threshold, "best_eval": best["eval"],
             "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"]}
+
+
+def selection_score(ev: dict) -> float:
+    """Score of one periodic evaluation (higher is better; -inf: not eligible).
+
+    Nominal (``ev`` from ``quick_eval`` alone): the worst PSD-peak cell, eligible when stable and every
+    RMS reduction is > 0. Robust (``ev["select"]`` holds a ``quick_eval`` of the selection members):
+    min(that nominal score, the worst member's worst PSD-peak cell, the worst member's worst RMS cell),
+    eligible when both runs are stable."""
+    if not ev["stable"] or min(ev["rms_red_pct"]) <= 0:
+        return -math.inf
+    score = ev["worst_psd_pct"]
+    sel = ev.get("select")
+    if sel is not None:
+        if not sel["stable"]:
+            return -math.inf
+        score = min(score, sel["worst_member_psd_pct"], sel["worst_member_rms_pct"])
+    return float(score)
 
 
 def act(actor: ActorMLP, obs) -> np.ndarray:

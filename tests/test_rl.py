@@ -111,7 +111,7 @@ def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
 
 # The policies this revision ships (agents/policies/README.md). A listed file that is missing fails;
 # a .pt file in the folder that is not listed fails too, so the list and the folder cannot drift apart.
-SHIPPED = ("ddpg", "td3", "sac")
+SHIPPED = ("ddpg", "td3", "sac", "ddpg-dr", "td3-dr")
 POLICY_DIR = ROOT / "agents" / "policies"
 
 
@@ -159,3 +159,35 @@ def test_actor_and_actor_controller_refuse_an_observation_of_the_wrong_size():
     with pytest.raises(BadInput, match=r"sensors must have shape \(2, 4\)"):
         ctl.step(np.zeros((2, 3)))
     assert ctl.step(np.zeros((2, 4))).shape == (2, 4)
+
+
+def test_robust_selection_scores_the_worst_of_nominal_and_the_selection_members():
+    nominal = {"stable": True, "rms_red_pct": [40.0, 41.0, 42.0, 43.0], "worst_psd_pct": 60.0}
+    assert C.selection_score(nominal) == 60.0
+    members = {"stable": True, "worst_member_psd_pct": 30.0, "worst_member_rms_pct": 12.5}
+    assert C.selection_score({**nominal, "select": members}) == 12.5
+    assert C.selection_score({**nominal, "select": {**members, "stable": False}}) == -np.inf
+    assert C.selection_score({**nominal, "rms_red_pct": [40.0, -1.0, 42.0, 43.0]}) == -np.inf
+
+
+def test_teacher_options_reach_the_cloned_teacher():
+    """A teacher told to pay 100x more for effort gives a clone with smaller drives on the same data."""
+    from agents.ddpg import DDPGConfig
+
+    def clone_gain(opts):
+        cfg = DDPGConfig(bc_teacher="lqg", bc_teacher_options=opts, bc_epochs=0, bc_rows=2, bc_steps=400,
+                         bc_probe_v=0.0, threads=1)
+        actor = C.make_actor(cfg)
+        bc = C.behaviour_clone(actor, cfg, log=lambda m: None)
+        assert bc["teacher_options"] == opts
+        return bc["rounds"][0]["teacher_rms_v"]
+
+    assert clone_gain({"effort_weight": 10.0}) < 0.5 * clone_gain({})
+
+
+@pytest.mark.parametrize("name", ["ddpg-dr", "td3-dr"])
+def test_robust_policies_were_trained_with_domain_randomisation_from_the_robust_teacher(name):
+    _, meta = load_actor(POLICY_DIR / f"{name}.pt")
+    prov = meta["provenance"]
+    assert prov["plant"].startswith("perturbed:") and prov["config"]["select_plant"].startswith("perturbed:")
+    assert prov["bc"]["teacher"] == "lqg" and prov["bc"]["teacher_options"]["sensor_noise_v"] > 1e-3
