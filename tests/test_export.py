@@ -19,6 +19,7 @@ import torch
 from agents.mlp import ActorMLP, save_actor
 from bench.cli import main as cli_main
 from deploy import export as dexport
+from deploy import mlp_c
 from deploy.linear_c import export_fir_bank, export_state_space
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc") is None,
@@ -43,6 +44,16 @@ def make(folder: Path, *targets: str, check: bool = True) -> subprocess.Complete
 
 def errors_reported(stdout: str) -> list[float]:
     return [float(m) for m in re.findall(r"^max_abs_err_v=(\S+)", stdout, re.M)]
+
+
+def native_has_avx2() -> bool:
+    """Whether ``cc -march=native`` builds the kernel's AVX2 + FMA path on this machine."""
+    proc = subprocess.run(["cc", "-march=native", "-dM", "-E", "-"], input="", capture_output=True, text=True)
+    return proc.returncode == 0 and "__AVX2__" in proc.stdout and "__FMA__" in proc.stdout
+
+
+def tanh_ulp_reported(stdout: str) -> list[float]:
+    return [float(m) for m in re.findall(r"^tanh_max_ulp=(\S+)", stdout, re.M)]
 
 
 def actor_file(folder: Path, hidden, seed: int, name: str) -> Path:
@@ -70,6 +81,9 @@ def test_small_actor_equals_pytorch_at_O0_O2_and_native(small):
     errs = errors_reported(proc.stdout)
     assert len(errs) == 3 and max(errs) <= TOL_V, proc.stdout
     assert proc.stdout.count("checks=passed") == 3  # includes the NaN/inf, reentrancy and NULL checks
+    if native_has_avx2():  # the native build runs the AVX2 path with the vector tanh, whose error is asserted
+        assert "simd=avx2 tanh=vector" in proc.stdout and "specials=passed" in proc.stdout
+        assert len(tanh_ulp_reported(proc.stdout)) == 1 and tanh_ulp_reported(proc.stdout)[0] <= 2.0
     manifest = json.loads((small / "manifest.json").read_text())
     assert manifest["vector_steps"] == 10_000 and manifest["vector_drive_rms_v"] > 1e-2  # not a trivial signal
 
@@ -92,11 +106,12 @@ def test_sanitizer_build_passes(small, tmp_path):
                       capture_output=True).returncode != 0:
         pytest.skip("this compiler has no AddressSanitizer/UBSan runtime")
     proc = make(small, "sanitize")
-    assert errors_reported(proc.stdout)[0] <= TOL_V and "checks=passed" in proc.stdout
+    errs = errors_reported(proc.stdout)  # the scalar path and the -march=native (AVX2) path
+    assert len(errs) == 2 and max(errs) <= TOL_V and proc.stdout.count("checks=passed") == 2, proc.stdout
 
 
 def test_bench_prints_latency_naive_and_footprint(small):
-    out = make(small, "bench", "HOT_STEPS=2000", "LOOP_STEPS=100").stdout
+    out = make(small, "bench", "HOT_STEPS=2000", "LOOP_STEPS=100", "TANH_STRIDE=64").stdout
     line = re.search(r"^median_us=(\S+) p99_us=(\S+) max_us=(\S+) naive_median_us=(\S+)$", out, re.M)
     assert line, out
     median, p99, worst, naive = map(float, line.groups())
@@ -105,6 +120,51 @@ def test_bench_prints_latency_naive_and_footprint(small):
     assert int(re.search(r"state_bytes=(\d+)", out).group(1)) > 0
     assert int(re.search(r"stack_bytes=(\d+)", out).group(1)) <= 4096
     assert float(re.search(r"fast_tanh_max_err=(\S+)", out).group(1)) < 1e-6
+    assert re.search(r"^weights_stream_floor_us=\S+", out, re.M)
+    if native_has_avx2():  # the sweep: every 64th float in [0, 10] and its negative (make bench: every 16th)
+        sweep = re.search(r"^tanh_max_ulp=(\S+) libm_tanhf_max_ulp=(\S+) .*points=(\d+) stride=64 ", out, re.M)
+        assert sweep and float(sweep.group(1)) <= 2.0 and int(sweep.group(3)) > 30_000_000, out
+        assert float(re.search(r"^median_us=\S+ .*naive_median_us=(\S+)$", out, re.M).group(1)) > median
+
+
+def test_odd_widths_pad_panels_and_run_narrow_layers_as_dot_products(work):
+    """Widths that are not whole 8-float vectors (20, 12), a hidden layer narrower than 8 (5), inputs that
+    are not whole vectors: zero-padded panels, dot-product layers and their tails, on both paths."""
+    out = work / "odd"
+    manifest = dexport.export_controller(str(actor_file(work, (20, 12, 5), 8, "odd")), out, steps=2000)
+    assert manifest["panel_plan"] == "L0: 24; L1: 16; L2: dot; L3: dot"
+    make(out, "build/test_O2", "build/test_native")
+    for build in ("test_O2", "test_native"):
+        run = subprocess.run([str(out / "build" / build)], capture_output=True, text=True, timeout=300)
+        errs = errors_reported(run.stdout)
+        assert run.returncode == 0 and len(errs) == 1 and errs[0] <= TOL_V, run.stdout + run.stderr
+
+
+def test_panel_layout_holds_every_weight_once_in_streaming_order():
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal((200, 200)).astype(np.float32)
+    kind, vecs = mlp_c.plan_layer(200)
+    assert kind == "panel" and vecs == [9, 8, 8] and mlp_c.plan_layer(4) == ("dot", [])
+    flat = mlp_c.panels(w, vecs)
+    assert flat.size == w.size
+    # panel 1 (outputs 72..135), input row 3 starts at 200 * 72 + 3 * 64
+    assert np.array_equal(flat[200 * 72 + 3 * 64: 200 * 72 + 4 * 64], w[72:136, 3])
+    kind, vecs = mlp_c.plan_layer(20)
+    padded = mlp_c.panels(w[:20, :7], vecs)
+    assert vecs == [3] and padded.size == 24 * 7 and np.all(padded.reshape(7, 24)[:, 20:] == 0)
+
+
+def test_a_vector_tanh_off_by_more_than_two_ulp_fails_the_test_target(small, tmp_path):
+    if not native_has_avx2():
+        pytest.skip("no AVX2 + FMA on this machine: the vector tanh is not built")
+    bad = tmp_path / "badtanh"
+    shutil.copytree(small, bad, ignore=shutil.ignore_patterns("build"))
+    text = (bad / "avc.c").read_text()
+    assert text.count("0x1.11106p-3f") == 1  # the x^5 coefficient (2/15) of the small-argument polynomial
+    (bad / "avc.c").write_text(text.replace("0x1.11106p-3f", "0x1.11206p-3f"))
+    make(bad, "build/tanh_check")
+    run = subprocess.run([str(bad / "build" / "tanh_check"), "256"], capture_output=True, text=True, timeout=300)
+    assert run.returncode != 0 and tanh_ulp_reported(run.stdout)[0] > 2.0, run.stdout
 
 
 def test_kernel_object_needs_no_heap_and_only_libm(small, tmp_path):
@@ -112,6 +172,10 @@ def test_kernel_object_needs_no_heap_and_only_libm(small, tmp_path):
     subprocess.run(["cc", "-std=c99", "-O2", "-c", str(small / "avc.c"), "-o", str(obj)], check=True)
     undefined = set(subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True, check=True).stdout.split()) - {"U"}
     assert undefined <= {"tanhf", "memset", "memcpy"}, undefined
+    if native_has_avx2():  # the AVX2 path computes tanh itself: no libm call at all
+        subprocess.run(["cc", "-std=c99", "-O3", "-march=native", "-c", str(small / "avc.c"), "-o", str(obj)], check=True)
+        undefined = set(subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True, check=True).stdout.split()) - {"U"}
+        assert undefined <= {"memset", "memcpy"}, undefined
 
 
 def test_a_wrong_expected_value_fails_the_test_bench(small, tmp_path):
