@@ -9,21 +9,262 @@ primary path). The loop gives the controller y(n-1) at sample n, so each step ad
 e(n-1) and r(n-1 - k) before it computes u(n).
 
 Normalised step (NFxLMS): mu_n = mu / (eps + ||R(n)||^2), R the window of filtered references;
-leakage: w <- (1 - leakage) w - mu_n grad.
+leakage: w <- (1 - leakage) w - mu_n grad. Optional step-size schedule ("gear shifting"): with
+``mu_decay_s`` > 0 the step falls from ``mu`` to ``mu_final`` as exp(-t / mu_decay_s) over the adapting
+time t, a large step to converge and a small one to sit close to the optimum (see ``fxlms-fb``).
 Divergence guard: a row whose coefficients leave +-``coef_limit`` (or turn non-finite) is zeroed
 and frozen (no control, no adaptation) and reported in ``info()["diverged"]``; the output is
 never NaN.
 
 The engine ``FxLMSCore`` is shared with ``fxlms-fb`` (agents/fxlms_fb.py), which feeds it a
 four-channel reference synthesised from the sensors.
+
+Speed: one control sample of a batch is a handful of calls -- a numba "head" kernel (adaptation, the
+new reference sample), one BLAS product for the filtered references of every row and reference channel
+(float32: the largest cost of a step), and a numba "tail" kernel (ring buffers, normalisation power,
+drives, guards) -- instead of a few dozen numpy operations. The kernels are serial and compiled without
+fastmath, so a run repeats bit for bit and does not depend on the number of threads (checked with 1 and
+2 BLAS / numba threads). Measured on the shared 2-core machine, old and new interleaved in one run
+(B = 64, 30 s of fir/sim1, ``step()`` alone inside the loop, medians of 3): fxlms 4.9 s -> 2.5 s,
+fxlms-fb 9.7 s -> 4.3 s.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from agents.base import N_ACTUATORS, N_SENSORS, Controller, DesignContext
-from agents.linear_models import (History, check_secondary, compose_paths, design_band_inverse, design_weights,
+from agents.linear_models import (check_secondary, compose_paths, design_band_inverse, design_weights,
                                   parse_options, require)
+
+
+# -- the per-sample kernels (numba; serial, no fastmath: bit-deterministic, independent of thread count) --
+# State lives in numpy arrays owned by FxLMSCore / FeedbackFxLMS. Ring buffers write each sample twice
+# (at pos and pos + L), so the window buf[pos:pos + L] (index 0 the newest) is always contiguous.
+# One sample = a "head" kernel (adapt with the error, store the new reference sample), one BLAS product
+# for the filtered references of all rows (FxLMSCore._filter: the one O(B n_ref N 16) part), and the
+# "tail" kernel (filtered-reference ring, its power, the drives, the guard). Per batch row the kernels
+# do all of that row's work before the next row (its few kB of state stay in cache).
+# ist (int64): [pos_v, pos_r, steps, adapting, normalised, warm_steps, check_every, resum_every,
+#               any_diverged, pos_p]
+# par (float64): [mu (the current step size), keep = 1 - leakage, eps, coef_limit, error_limit_v, drive_guard_v,
+#                 max_abs_coef, mu_final, decay (per adapting sample: mu <- mu_final + decay (mu - mu_final))]
+_POS_V, _POS_R, _STEPS, _ADAPTING, _NORMALISED, _WARM, _CHECK, _RESUM, _ANY_DIV, _POS_P = range(10)
+_MU, _KEEP, _EPS, _COEF_LIM, _ERR_LIM, _DRIVE_GUARD, _MAX_COEF, _MU_FINAL, _DECAY = range(9)
+_jit = numba.njit(cache=True, nogil=True)
+
+
+@_jit
+def _mark_row(w, diverged, ist, b):
+    diverged[b] = True
+    ist[_ANY_DIV] = 1
+    w[b] = 0.0
+
+
+@_jit
+def _adapt_row(b, e, w, r_buf, power, diverged, ist, par, pr, check):
+    """Row b: w <- keep w - step sum_j e_j R_j (R: the filtered-reference window at ring position pr);
+    e (B, 4) V, w (B, taps * n_ref, 4), r_buf (B, 2 taps, 4, n_ref * 4)."""
+    if diverged[b]:
+        return
+    for j in range(e.shape[1]):
+        if not abs(e[b, j]) <= par[_ERR_LIM]:            # NaN counts as bad
+            _mark_row(w, diverged, ist, b)
+            return
+    taps, nc = r_buf.shape[1] // 2, r_buf.shape[3]
+    wb = w[b].reshape((taps, nc))
+    step = par[_MU] / (par[_EPS] + power[b]) if ist[_NORMALISED] else par[_MU]
+    keep = par[_KEEP]
+    e0, e1, e2, e3 = e[b, 0], e[b, 1], e[b, 2], e[b, 3]
+    for k in range(taps):
+        r0, r1, r2, r3 = r_buf[b, pr + k, 0], r_buf[b, pr + k, 1], r_buf[b, pr + k, 2], r_buf[b, pr + k, 3]
+        wk = wb[k]
+        for c in range(nc):
+            wk[c] = keep * wk[c] - step * (e0 * r0[c] + e1 * r1[c] + e2 * r2[c] + e3 * r3[c])
+    if check:
+        peak = 0.0
+        for k in range(taps):
+            for c in range(nc):
+                a = abs(wb[k, c])
+                if not a <= par[_COEF_LIM]:
+                    _mark_row(w, diverged, ist, b)
+                    return
+                peak = max(peak, a)
+        par[_MAX_COEF] = max(par[_MAX_COEF], peak)
+
+
+@_jit
+def _anneal(par):
+    """One adapting sample of the step-size schedule: mu approaches mu_final geometrically."""
+    par[_MU] = par[_MU_FINAL] + par[_DECAY] * (par[_MU] - par[_MU_FINAL])
+
+
+@_jit
+def _adapt(e, w, r_buf, power, diverged, ist, par):
+    """Adapt every row with the error e (B, 4) V of the sample the newest filtered reference belongs to."""
+    if ist[_ADAPTING] != 0 and ist[_STEPS] >= ist[_WARM]:
+        check = ist[_STEPS] % ist[_CHECK] == 0
+        for b in range(w.shape[0]):
+            _adapt_row(b, e, w, r_buf, power, diverged, ist, par, ist[_POS_R], check)
+        _anneal(par)
+
+
+@_jit
+def _advance(ist, v_buf, r_buf, u_pre):
+    """Advance the ring positions of the reference, the filtered reference and the pre-filter by one sample."""
+    ist[_POS_V] = (ist[_POS_V] - 1) % (v_buf.shape[2] // 2)
+    ist[_POS_R] = (ist[_POS_R] - 1) % (r_buf.shape[1] // 2)
+    if u_pre.shape[1]:
+        ist[_POS_P] = (ist[_POS_P] - 1) % (u_pre.shape[1] // 2)
+    ist[_STEPS] += 1
+
+
+@_jit
+def _store_v_row(b, v, v_buf, pv):
+    lv = v_buf.shape[2] // 2
+    for i in range(v_buf.shape[1]):
+        v_buf[b, i, pv] = v[b, i]
+        v_buf[b, i, pv + lv] = v[b, i]
+
+
+@_jit
+def _push_v(v, v_buf, r_buf, u_pre, ist):
+    """Store the reference sample v(n) (B, n_ref) of every row (the head without adaptation)."""
+    _advance(ist, v_buf, r_buf, u_pre)
+    for b in range(v.shape[0]):
+        _store_v_row(b, v, v_buf, ist[_POS_V])
+
+
+@_jit
+def _ff_head(e, v, w, v_buf, r_buf, power, diverged, u_pre, ist, par):
+    """Feed-forward head: adapt on e (B, 4), store v(n) (B, n_ref)."""
+    adapt = ist[_ADAPTING] != 0 and ist[_STEPS] >= ist[_WARM]
+    check = ist[_STEPS] % ist[_CHECK] == 0
+    pr_old = ist[_POS_R]
+    _advance(ist, v_buf, r_buf, u_pre)
+    for b in range(w.shape[0]):
+        if adapt:
+            _adapt_row(b, e, w, r_buf, power, diverged, ist, par, pr_old, check)
+        _store_v_row(b, v, v_buf, ist[_POS_V])
+    if adapt:
+        _anneal(par)
+
+
+@_jit
+def _imc_head(y, su, mix, w, v_buf, r_buf, power, diverged, u_pre, ist, par, d_hat, ref):
+    """Feedback (IMC) head: adapt on y (B, 4), d^ = y - su (su (B, 4): the model's actuator contribution),
+    store the reference d^ @ mix (4, n_ref)."""
+    adapt = ist[_ADAPTING] != 0 and ist[_STEPS] >= ist[_WARM]
+    check = ist[_STEPS] % ist[_CHECK] == 0
+    pr_old = ist[_POS_R]
+    _advance(ist, v_buf, r_buf, u_pre)
+    for b in range(y.shape[0]):
+        if adapt:
+            _adapt_row(b, y, w, r_buf, power, diverged, ist, par, pr_old, check)
+        for j in range(y.shape[1]):
+            d_hat[b, j] = y[b, j] - su[b, j]
+        for i in range(mix.shape[1]):
+            s = 0.0
+            for j in range(mix.shape[0]):
+                s += d_hat[b, j] * mix[j, i]
+            ref[b, i] = s
+        _store_v_row(b, ref, v_buf, ist[_POS_V])
+    if adapt:
+        _anneal(par)
+
+
+@_jit
+def _tail(r_new, w, v_buf, r_buf, power, diverged, u, ist, par, t_coef, u_pre, u_buf, pos_u, limit_v):
+    """Store the filtered references r_new (B n_ref, 4j * 4a) rows (b, i) and compute the drives u(n) (B, 4):
+    u'(n)[a] = sum_k sum_i w[k n_ref + i, a] v_i(n - k); with a pre-filter T (t_coef (NT, 4c, 4a), ring
+    u_pre (B, 2 NT, 4)) u(n)[a] = sum_k sum_c T[a, c, k] u'_c(n - k), else u = u'. A row whose u leaves
+    +-drive_guard_v (or is NaN) is marked diverged and outputs 0. With a drive ring u_buf (B, 2N, 4)
+    (feedback), the applied drive clip(u, +-limit_v) is appended; returns its new position."""
+    nb, n_ref, n_act = w.shape[0], v_buf.shape[1], w.shape[2]
+    taps, n_j, nc = r_buf.shape[1] // 2, r_buf.shape[2], r_buf.shape[3]
+    pv, pr, pp = ist[_POS_V], ist[_POS_R], ist[_POS_P]
+    resum = ist[_STEPS] % ist[_RESUM] == 0
+    nt = t_coef.shape[0]
+    n_u = u_buf.shape[1] // 2
+    p_u = (pos_u - 1) % n_u if n_u else 0
+    for b in range(nb):
+        # the filtered-reference ring and its running power
+        old = 0.0
+        for j in range(n_j):
+            for c in range(nc):
+                x = r_buf[b, pr, j, c]
+                old += x * x
+        new = 0.0
+        for i in range(n_ref):
+            rr = r_new[b * n_ref + i]
+            for j in range(n_j):
+                for a in range(n_act):
+                    x = rr[j * n_act + a]
+                    r_buf[b, pr, j, i * n_act + a] = x
+                    r_buf[b, pr + taps, j, i * n_act + a] = x
+                    new += x * x
+        if resum:                                    # exact recomputation against round-off drift
+            p = 0.0
+            for k in range(taps):
+                for j in range(n_j):
+                    for c in range(nc):
+                        x = r_buf[b, pr + k, j, c]
+                        p += x * x
+            power[b] = p
+        else:
+            power[b] += new - old
+        # the drives
+        u0 = u1 = u2 = u3 = 0.0
+        wb = w[b]
+        for k in range(taps):
+            for i in range(n_ref):
+                x = v_buf[b, i, pv + k]
+                wr = wb[k * n_ref + i]
+                u0 += x * wr[0]
+                u1 += x * wr[1]
+                u2 += x * wr[2]
+                u3 += x * wr[3]
+        if nt:
+            u_pre[b, pp, 0] = u_pre[b, pp + nt, 0] = u0
+            u_pre[b, pp, 1] = u_pre[b, pp + nt, 1] = u1
+            u_pre[b, pp, 2] = u_pre[b, pp + nt, 2] = u2
+            u_pre[b, pp, 3] = u_pre[b, pp + nt, 3] = u3
+            u0 = u1 = u2 = u3 = 0.0
+            for k in range(nt):
+                for c in range(n_act):
+                    x = u_pre[b, pp + k, c]
+                    tk = t_coef[k, c]
+                    u0 += x * tk[0]
+                    u1 += x * tk[1]
+                    u2 += x * tk[2]
+                    u3 += x * tk[3]
+        g = par[_DRIVE_GUARD]
+        if not (abs(u0) <= g and abs(u1) <= g and abs(u2) <= g and abs(u3) <= g):
+            _mark_row(w, diverged, ist, b)
+            u0 = u1 = u2 = u3 = 0.0
+            if nt:                                   # the frozen row's pre-filter history restarts from 0
+                u_pre[b] = 0.0
+        u[b, 0], u[b, 1], u[b, 2], u[b, 3] = u0, u1, u2, u3
+        if n_u:
+            for a in range(n_act):
+                x = min(max(u[b, a], -limit_v), limit_v)
+                u_buf[b, p_u, a] = x
+                u_buf[b, p_u + n_u, a] = x
+    return p_u
+
+
+@_jit
+def _imc_push(u, u_buf, pos_u, limit_v):
+    """Append the applied drive clip(u(n), +-limit_v) (B, 4) to the ring u_buf (B, 2N, 4); returns its new
+    position."""
+    n = u_buf.shape[1] // 2
+    p = (pos_u - 1) % n
+    for b in range(u.shape[0]):
+        for a in range(u_buf.shape[2]):
+            x = min(max(u[b, a], -limit_v), limit_v)
+            u_buf[b, p, a] = x
+            u_buf[b, p + n, a] = x
+    return p
 
 
 class FxLMSCore:
@@ -31,16 +272,23 @@ class FxLMSCore:
 
     s_hat: secondary-path estimate (4 sensors, 4 actuators, N). Control filters W (B, taps*n_ref, 4)
     with row index k*n_ref + i (lag k, reference channel i). Per step: ``adapt(e)`` with the error
-    matching the newest filtered reference, then ``push_reference(v)``, then ``output()``.
-    The divergence guard checks the coefficients every ``CHECK_EVERY`` steps and the error every
-    step; ``output()`` never returns NaN."""
+    matching the newest filtered reference, then ``push_reference(v)``, then ``output()`` -- or all
+    three in one kernel call, ``step(e, v)``. The divergence guard checks the coefficients every
+    ``CHECK_EVERY`` steps and the error every step; ``output()`` never returns NaN.
+
+    The per-sample work is done by the numba kernels above on state arrays owned here: ``w``
+    (B, taps*n_ref, 4), the reference ring ``v_buf`` (B, n_ref, 2 Lv), the filtered-reference ring
+    ``r_buf`` (B, 2 taps, 4 sensors, n_ref * 4 actuators) and its running power ``power`` (B,) V^2.
+    The step options (mu, leakage, ...) are fixed at construction."""
 
     CHECK_EVERY = 8
     RESUM_EVERY = 1024  # exact recomputation of the running filtered-reference power
+    FILTER_DTYPE = np.float32  # precision of the filtered-reference product (see _filter)
 
     def __init__(self, s_hat: np.ndarray, n_ref: int, taps: int, mu: float, leakage: float,
                  normalised: bool, eps: float, coef_limit: float, batch_size: int,
-                 error_limit_v: float = 20.0, pre: np.ndarray | None = None, drive_guard_v: float = 10.0):
+                 error_limit_v: float = 20.0, pre: np.ndarray | None = None, drive_guard_v: float = 10.0,
+                 mu_final: float | None = None, mu_decay_samples: float = 0.0):
         self.s_hat = check_secondary(s_hat)
         # optional fixed pre-filter T (4a, 4c, NT): u = T * u', the adaptive part sees s_hat * T
         self.pre = None if pre is None else np.asarray(pre, dtype=np.float64)
@@ -51,17 +299,40 @@ class FxLMSCore:
         self.mu, self.leakage, self.normalised = float(mu), float(leakage), bool(normalised)
         self.eps, self.coef_limit, self.error_limit_v = float(eps), float(coef_limit), float(error_limit_v)
         self.drive_guard_v = float(drive_guard_v)
-        # s_flat[m, j*4 + a] = s_hat[j, a, m]  ->  r[i, (j, a)] = sum_m v[m, i] s_flat[m, (j, a)]
-        self._s_flat = np.ascontiguousarray(np.transpose(path, (2, 0, 1)).reshape(self.n_sec, -1))
-        if self.pre is not None:
-            # t_flat[(k, c), a] = T[a, c, k]
-            self._t_flat = np.ascontiguousarray(np.transpose(self.pre, (2, 1, 0)).reshape(-1, N_ACTUATORS))
-        self.adapting = True
-        self.w_frozen = None   # (B or 1, taps*n_ref, 4): filters that reset() restores while frozen
+        # path_flat[m, j*4 + a] = path[j, a, m]  ->  r[j, i, a] = sum_m v_i(n - m) path_flat[m, (j, a)]
+        self._path_flat = np.ascontiguousarray(np.transpose(path, (2, 0, 1)).reshape(self.n_sec, -1))
+        # t_coef[k, c, a] = T[a, c, k] (no pre-filter: zero taps, which the kernels skip)
+        self._t_coef = (np.zeros((0, N_ACTUATORS, N_ACTUATORS)) if self.pre is None
+                        else np.ascontiguousarray(np.transpose(self.pre, (2, 1, 0))))
+        self._path_lo = self._path_flat.astype(self.FILTER_DTYPE)
+        self._lv = max(self.taps, self.n_sec)
         # adapt only once the filtered-reference window is full (an NLMS step on a half-empty
         # window is huge and makes the filters jump)
         self.warm_steps = self.taps + self.n_sec
+        self._ist = np.zeros(10, np.int64)
+        self._ist[[_ADAPTING, _NORMALISED, _WARM, _CHECK, _RESUM]] = (
+            1, int(self.normalised), self.warm_steps, self.CHECK_EVERY, self.RESUM_EVERY)
+        # step-size schedule: mu(n) = mu_final + (mu - mu_final) exp(-n / mu_decay_samples) over the adapting
+        # samples n since reset (mu_decay_samples 0: the constant step mu)
+        self.mu_final = self.mu if mu_final is None or not mu_decay_samples > 0 else float(mu_final)
+        self.mu_decay_samples = float(mu_decay_samples) if mu_decay_samples > 0 else 0.0
+        decay = float(np.exp(-1.0 / self.mu_decay_samples)) if self.mu_decay_samples else 1.0
+        self._par = np.zeros(9)
+        self._par[[_MU, _KEEP, _EPS, _COEF_LIM, _ERR_LIM, _DRIVE_GUARD, _MU_FINAL, _DECAY]] = (
+            self.mu, 1.0 - self.leakage, self.eps, self.coef_limit, self.error_limit_v, self.drive_guard_v,
+            self.mu_final, decay)
+        self.w_frozen = None   # (B or 1, taps*n_ref, 4): filters that reset() restores while frozen
         self.reset(batch_size)
+
+    # the kernels' integer / float state, as attributes
+    steps = property(lambda self: int(self._ist[_STEPS]),
+                     lambda self, n: self._ist.__setitem__(_STEPS, int(n)), doc="samples pushed since reset")
+    adapting = property(lambda self: bool(self._ist[_ADAPTING]),
+                        lambda self, on: self._ist.__setitem__(_ADAPTING, int(bool(on))))
+    any_diverged = property(lambda self: bool(self._ist[_ANY_DIV]))
+    mu_now = property(lambda self: float(self._par[_MU]), doc="the current step size of the schedule")
+    max_abs_coef = property(lambda self: float(self._par[_MAX_COEF]),
+                            doc="largest |w| seen by the coefficient guard (V/V)")
 
     def reset(self, batch_size: int) -> None:
         self.batch_size = b = int(batch_size)
@@ -70,18 +341,18 @@ class FxLMSCore:
             require(self.w_frozen.shape[0] in (1, b),
                     f"frozen filters of {self.w_frozen.shape[0]} rows cannot serve a batch of {b}")
             self.w[:] = self.w_frozen
-        # references channel-first, (B, n_ref, time): the filtered-reference product reads the window
-        # as a (B * n_ref, N) matrix without a copy
-        self.v_hist = History(b, max(self.taps, self.n_sec), (), lead_shape=(self.n_ref,))
-        # filtered references, sensor axis first: (B, 4 sensors, taps, n_ref, 4 actuators)
-        self.r_hist = History(b, self.taps, (self.n_ref, N_ACTUATORS), lead_shape=(N_SENSORS,))
+        self.v_buf = np.zeros((b, self.n_ref, 2 * self._lv))
+        self.r_buf = np.zeros((b, 2 * self.taps, N_SENSORS, self.n_ref * N_ACTUATORS))
         self.power = np.zeros(b)
-        if self.pre is not None:
-            self.u_pre = History(b, self.pre.shape[2], (N_ACTUATORS,))
+        self.u_pre = np.zeros((b, 2 * self._t_coef.shape[0], N_ACTUATORS))   # u' ring of the pre-filter
         self.diverged = np.zeros(b, bool)
-        self.any_diverged = False
-        self.steps = 0
-        self.max_abs_coef = 0.0
+        self._u = np.zeros((b, N_ACTUATORS))
+        self._r_new = np.empty((b * self.n_ref, N_SENSORS * N_ACTUATORS), self.FILTER_DTYPE)  # newest r(n)
+        self._v_lo = np.empty((b * self.n_ref, self.n_sec), self.FILTER_DTYPE)
+        self._no_ring = np.zeros((b, 0, N_ACTUATORS))                       # "no drive ring" for _tail
+        self._ist[[_POS_V, _POS_R, _STEPS, _ANY_DIV, _POS_P]] = 0
+        self._par[_MAX_COEF] = 0.0
+        self._par[_MU] = self.mu                 # the step-size schedule starts again
 
     def freeze(self, frozen: bool = True) -> None:
         """Stop adapting and keep the current filters across ``reset`` (frozen) or resume adapting
@@ -91,72 +362,53 @@ class FxLMSCore:
 
     def adapt(self, e: np.ndarray) -> None:
         """One gradient step with the error e (B, 4) V of the sample the newest filtered reference
-        belongs to."""
-        if not self.adapting or self.steps < self.warm_steps:
-            return
-        b = self.batch_size
-        if not np.abs(e).max() <= self.error_limit_v:                     # one reduction when all is well
-            self._mark(~(np.abs(e).max(axis=1) <= self.error_limit_v))
-        if self.any_diverged:
-            e = np.where(self.diverged[:, None], 0.0, e)
-        rwin = self.r_hist.window().reshape(b, N_SENSORS, -1)              # (B, 4j, taps*n_ref*4a)
-        grad = (e[:, None, :] @ rwin).reshape(self.w.shape)
-        if self.normalised:
-            step = self.mu / (self.eps + self.power)
-        else:
-            step = self.mu
-        if self.leakage:
-            self.w *= 1.0 - self.leakage
-        self.w -= (step[:, None, None] if self.normalised else step) * grad
-        if self.steps % self.CHECK_EVERY == 0:
-            self.check()
+        belongs to (rows whose error leaves +-error_limit_v are marked diverged)."""
+        _adapt(_f64(e), self.w, self.r_buf, self.power, self.diverged, self._ist, self._par)
 
-    def check(self) -> None:
-        """The coefficient guard: rows beyond ``coef_limit`` (or non-finite) are zeroed and frozen."""
-        peak = np.max(np.abs(self.w), axis=(1, 2))
-        bad = ~(peak <= self.coef_limit)                                    # catches NaN too
-        if bad.any():
-            self._mark(bad)
-            peak = np.where(bad, 0.0, peak)
-        self.max_abs_coef = max(self.max_abs_coef, float(np.max(peak)))
+    def _filter(self) -> None:
+        """r(n) of every row and reference channel in one BLAS product: (B n_ref, N) @ (N, 4j * 4a), in
+        float32 (FILTER_DTYPE): the filtered reference only sets the gradient's direction, where 1e-7 relative
+        round-off is far below the LMS gradient noise, and sgemm takes half the time of dgemm (the largest
+        cost of a step). The filters, the drives and the IMC model stay float64."""
+        pv = int(self._ist[_POS_V])
+        np.copyto(self._v_lo, self.v_buf.reshape(self.batch_size * self.n_ref, -1)[:, pv:pv + self.n_sec])
+        np.matmul(self._v_lo, self._path_lo, out=self._r_new)
 
-    def _mark(self, rows: np.ndarray) -> None:
-        self.diverged |= rows
-        self.any_diverged = bool(self.diverged.any())
-        self.w[rows] = 0.0
+    def _finish(self, u_buf: np.ndarray, pos_u: int, limit_v: float) -> int:
+        """The tail kernel: filtered-reference ring, drives into ``self._u``; returns the drive-ring position."""
+        self._u = np.empty((self.batch_size, N_ACTUATORS))
+        return _tail(self._r_new, self.w, self.v_buf, self.r_buf, self.power, self.diverged, self._u, self._ist,
+                     self._par, self._t_coef, self.u_pre, u_buf, pos_u, limit_v)
 
-    def push_reference(self, v: np.ndarray) -> None:
-        """Append the reference sample v(n) (B, n_ref) and its filtered version r(n)."""
-        b = self.batch_size
-        self.v_hist.push(v)
-        vwin = self.v_hist.window()[:, :, :self.n_sec]                      # (B, n_ref, N)
-        r = vwin.reshape(b * self.n_ref, self.n_sec) @ self._s_flat
-        r = r.reshape(b, self.n_ref, N_SENSORS, N_ACTUATORS).swapaxes(1, 2)   # (B, 4j, n_ref, 4a)
-        old = self.r_hist.oldest()
-        self.power += np.einsum("bjia,bjia->b", r, r) - np.einsum("bjia,bjia->b", old, old)
-        self.r_hist.push(r)
-        self.steps += 1
-        if self.steps % self.RESUM_EVERY == 0:
-            rw = self.r_hist.window().reshape(b, -1)
-            self.power = np.einsum("bi,bi->b", rw, rw)
+    def push_reference(self, v: np.ndarray) -> np.ndarray:
+        """Append the reference sample v(n) (B, n_ref) and its filtered version r(n); returns
+        u(n) (B, 4) V, as ``output()`` does."""
+        _push_v(_f64(v), self.v_buf, self.r_buf, self.u_pre, self._ist)
+        self._filter()
+        self._finish(self._no_ring, 0, 0.0)
+        return self._u
 
     def output(self) -> np.ndarray:
-        """u(n) (B, 4) V from the reference window (0 on rows that diverged)."""
-        x = self.v_hist.window()[:, :, :self.taps]                           # (B, n_ref, taps)
-        x = (x if self.n_ref == 1 else np.swapaxes(x, 1, 2)).reshape(self.batch_size, 1, -1)   # (k, i) order
-        u = (x @ self.w)[:, 0, :]
-        if self.pre is not None:
-            self.u_pre.push(u)
-            u = self.u_pre.window().reshape(self.batch_size, -1) @ self._t_flat
-        if not np.abs(u).max() <= self.drive_guard_v:                     # NaN counts as bad
-            bad = ~(np.abs(u).max(axis=1) <= self.drive_guard_v)
-            self._mark(bad)
-            u = np.where(bad[:, None], 0.0, u)
-        return u
+        """u(n) (B, 4) V for the newest reference sample (0 on rows that diverged; computed by
+        ``push_reference``)."""
+        return self._u
+
+    def step(self, e: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``adapt(e)``, ``push_reference(v)``, ``output()`` fused: u(n) (B, 4) V."""
+        _ff_head(_f64(e), _f64(v), self.w, self.v_buf, self.r_buf, self.power, self.diverged, self.u_pre,
+                 self._ist, self._par)
+        self._filter()
+        self._finish(self._no_ring, 0, 0.0)
+        return self._u
 
     def filters(self) -> np.ndarray:
         """The control filters (B, taps, n_ref, 4 actuators): u_a(n) = sum_k sum_i f[k, i, a] v_i(n-k)."""
         return self.w.reshape(self.batch_size, self.taps, self.n_ref, N_ACTUATORS).copy()
+
+
+def _f64(a) -> np.ndarray:
+    """A C-contiguous float64 array (no copy when it is one already): what the kernels are compiled for."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 FXLMS_DEFAULTS = {
@@ -164,6 +416,8 @@ FXLMS_DEFAULTS = {
     "taps": 32,           # control filter length per actuator, samples
     "leakage": 0.0,       # coefficient leak per sample (0: none)
     "normalised": True,   # NFxLMS (True) or plain FxLMS with a fixed step mu (False)
+    "mu_final": 0.0,      # step-size schedule: mu decays to this ... (only with mu_decay_s > 0)
+    "mu_decay_s": 0.0,    # ... with this time constant, s of adaptation (0: the constant step mu)
     "eps": 1e-6,          # regularisation of the normalisation, V^2
     "coef_limit": 1e3,    # divergence guard: |w| beyond this (V/V) marks the row diverged
     "error_limit_v": 20.0,  # divergence guard: a sensor beyond this (V) marks the row diverged
@@ -181,6 +435,8 @@ def _core_from_ctx(name: str, ctx: DesignContext, defaults: dict, secondary_path
     require(opts["mu"] > 0, f"{name}: option mu must be > 0, got {opts['mu']}")
     require(0 <= opts["leakage"] < 1, f"{name}: option leakage must lie in [0, 1), got {opts['leakage']}")
     require(opts["eps"] >= 0, f"{name}: option eps must be >= 0")
+    require(opts["mu_final"] >= 0 and opts["mu_decay_s"] >= 0,
+            f"{name}: options mu_final and mu_decay_s must be >= 0, got {opts['mu_final']}, {opts['mu_decay_s']}")
     require(opts["coef_limit"] > 0, f"{name}: option coef_limit must be > 0")
     if secondary_path is None:
         s_hat = design_weights(ctx.model)[:, 1:, :]
@@ -196,7 +452,7 @@ def _core_from_ctx(name: str, ctx: DesignContext, defaults: dict, secondary_path
                                   ridge=opts["precond_ridge"])
     core = FxLMSCore(s_hat, n_ref, opts["taps"], opts["mu"], opts["leakage"], opts["normalised"],
                      opts["eps"], opts["coef_limit"], ctx.batch_size, opts["error_limit_v"], pre,
-                     opts["drive_guard_v"])
+                     opts["drive_guard_v"], opts["mu_final"], opts["mu_decay_s"] * ctx.fs_hz)
     return opts, core
 
 
@@ -205,7 +461,8 @@ class FxLMS(Controller):
 
     Given: ``ctx.model``'s secondary paths x1..x4 -> d1..d4 only (or ``secondary_path``
     (4, 4, N) passed explicitly, e.g. in tests). Options (``ctx.options``): ``mu`` (0.005),
-    ``taps`` (32), ``leakage`` (0), ``normalised`` (True), ``eps`` (1e-6 V^2), ``coef_limit`` (1e3 V/V),
+    ``mu_final`` (0) and ``mu_decay_s`` (0 s: a constant step; > 0: mu falls to mu_final with that time
+    constant of adaptation), ``taps`` (32), ``leakage`` (0), ``normalised`` (True), ``eps`` (1e-6 V^2), ``coef_limit`` (1e3 V/V),
     ``error_limit_v`` (20 V: a sensor beyond it while adapting marks the row diverged),
     ``drive_guard_v`` (10 V: a requested drive beyond it marks the row diverged), ``precondition``
     (False: pre-filter the drives by a regularised band inverse T of the secondary paths, options
@@ -230,9 +487,7 @@ class FxLMS(Controller):
 
     def step(self, sensors_v, reference_v=None):
         require(reference_v is not None, f"{self.name} needs the exciter drive x0 as its reference")
-        self.core.adapt(np.asarray(sensors_v, dtype=np.float64))
-        self.core.push_reference(np.asarray(reference_v, dtype=np.float64).reshape(-1, 1))
-        return self.core.output()
+        return self.core.step(sensors_v, np.asarray(reference_v, dtype=np.float64).reshape(-1, 1))
 
     def info(self) -> dict:
         c = self.core

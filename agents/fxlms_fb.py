@@ -10,6 +10,26 @@ u(n) = sum_k sum_i w[k, i, :] d^_i(n-1-k). With a perfect model the loop is exac
 feed-forward problem on d^; with a mismatched model (``rig``) it is a feedback loop whose
 stability the divergence guard watches.
 
+Default step: a schedule, ``mu`` 0.04 falling to ``mu_final`` 0.004 with time constant ``mu_decay_s``
+4 s. Why (fir/sim1, 30 s after 5 s, seed 0; the worst cell is sensor 1 at 55 Hz): with a constant step
+the 55 Hz cell is stuck near 75 % for any mu from 0.005 to 0.02 (72.9 / 75.7 / 75.0 % at 0.02 / 0.01 /
+0.005) while 52 and 58 Hz improve with mu. Two effects set it. The secondary paths are badly
+conditioned at 55 Hz (singular values 0.88 ... 0.011, next to the 54.3 Hz plate mode), so the part of
+the 55 Hz disturbance in the weak direction converges at a rate ~ mu sigma_min^2, i.e. slowly; and a
+large constant step makes the filters jitter at the 3 Hz beat of neighbouring tones, which moves
+52 and 58 Hz energy to 55 Hz (the sideband floor). A large step early converges the strong modes and
+the weak direction's start; the small final step removes the jitter floor. Measured with the schedule:
+worst cell 85.3 % (was 75.7 %), every cell of Tables 1 and 2 at least the paper's DDPG. Tried and not
+taken: longer filters (taps 32: worse, 70 %), a single reference channel (sum/d1..d4: 64-70 %),
+whitening (below: 26-65 %), and ``precondition`` (a band inverse of the secondary paths in front of the
+drives: 95 % on fir/sim1, but its out-of-band gain makes the IMC loop unstable on every mismatched plant
+-- the guard trips on rig and on all four perturbed:medium members, even at mu 0.001).
+Set ``mu_decay_s`` 0 for a constant step. On ``rig`` (the emulated experiment: the fir model is a
+mismatched model there) the IMC loop grows with the early large step and the guard stops the controller
+before the scored window (diverged, no control); the former constant 0.01 stayed under the guard but
+amplified the vibration (RMS -21 / -49 / -49 / -55 %), so neither is usable there. The perturbed:medium
+members 0..3 stay bounded (RMS reductions 23-66 %, none diverged).
+
 Reference whitening (option ``whiten`` = order p > 0). NLMS converges each tone's mode at a rate
 proportional to that tone's share of the reference power, so a weak tone (sim1's 55 Hz, 0.12 V next
 to 0.40 and 0.36 V) converges several times slower than the strong ones, and a larger step size
@@ -29,11 +49,11 @@ from __future__ import annotations
 import numpy as np
 
 from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller, DesignContext
-from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
+from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx, _f64, _imc_head, _imc_push
 from agents.linear_models import History
 
-FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.01, taps=16, leakage=0.0, reference="all",
-                   whiten=0, whiten_seconds=1.0, whiten_ridge=0.01)
+FB_DEFAULTS = dict(FXLMS_DEFAULTS, mu=0.04, mu_final=0.004, mu_decay_s=4.0, taps=16, leakage=0.0,
+                   reference="all", whiten=0, whiten_seconds=1.0, whiten_ridge=0.01)
 REFERENCES = ("all", "sum", "d1", "d2", "d3", "d4")
 
 
@@ -41,7 +61,8 @@ class FeedbackFxLMS(Controller):
     """Feedback (IMC) multichannel NFxLMS on the estimated disturbance of all four sensors.
 
     Given: ``ctx.model``'s secondary paths only (or ``secondary_path`` (4, 4, N)). Options as
-    ``fxlms`` with defaults ``mu`` 0.01, ``taps`` 16 (per reference channel), ``leakage`` 0,
+    ``fxlms`` with defaults ``mu`` 0.04 -> ``mu_final`` 0.004 over ``mu_decay_s`` 4 s (the step-size
+    schedule, see the module docstring), ``taps`` 16 (per reference channel), ``leakage`` 0,
     ``reference`` ("all": the four d^ channels; "sum": their mean; "d1".."d4": one of them),
     ``normalised`` True, ``eps`` 1e-6 V^2, ``coef_limit`` 1e3, ``error_limit_v`` 20 V, ``whiten``
     (0: off; p > 0: whiten the reference by an order-p prediction-error filter designed after
@@ -72,11 +93,19 @@ class FeedbackFxLMS(Controller):
         self.n_sec = s.shape[2]
         # s_model[(m, a), j] = s[j, a, m]: y^_u(n) = u-window (B, N*4) @ s_model
         self._s_model = np.ascontiguousarray(np.transpose(s, (2, 1, 0)).reshape(-1, N_SENSORS))
+        self._mix = np.ascontiguousarray(self._ref_mix, dtype=np.float64)
+        # head kernel + one BLAS product + tail kernel per step, unless whitening (Python) sits in between
+        self._fused = not self.whiten_order
         self.reset(ctx.batch_size)
 
     def reset(self, batch_size: int) -> None:
         self.core.reset(batch_size)
-        self.u_hist = History(batch_size, self.n_sec, (N_ACTUATORS,))
+        # applied drives, newest first: the ring u_buf[pos_u:pos_u + N] (written twice, see agents.fxlms)
+        self.u_buf = np.zeros((batch_size, 2 * self.n_sec, N_ACTUATORS))
+        self.pos_u = 0
+        self._d_hat = np.zeros((batch_size, N_SENSORS))
+        self._su = np.zeros((batch_size, N_SENSORS))
+        self._ref = np.zeros((batch_size, self._ref_mix.shape[1]))
         if self.whiten_order:
             n_ref = self._ref_mix.shape[1]
             self.d_hist = History(batch_size, self.whiten_order + 1, (n_ref,))
@@ -117,19 +146,30 @@ class FeedbackFxLMS(Controller):
 
     def disturbance_estimate(self, sensors_v: np.ndarray) -> np.ndarray:
         """d^(n-1) = y(n-1) - S^ u up to n-1, (B, 4) V."""
-        b = sensors_v.shape[0]
-        return sensors_v - self.u_hist.window().reshape(b, -1) @ self._s_model
+        return _f64(sensors_v) - self._model_drive_part()
+
+    def _model_drive_part(self) -> np.ndarray:
+        """sum_m S^[m] u(n-1-m) (B, 4) V, one BLAS product over the drive ring (the newest N applied drives)."""
+        b, p = self.u_buf.shape[0], self.pos_u
+        uwin = self.u_buf.reshape(b, -1)[:, p * N_ACTUATORS:(p + self.n_sec) * N_ACTUATORS]
+        return np.matmul(uwin, self._s_model, out=self._su)
 
     def step(self, sensors_v, reference_v=None):
-        y = np.asarray(sensors_v, dtype=np.float64)
-        self.core.adapt(y)
+        y = _f64(sensors_v)
+        c = self.core
+        if self._fused:
+            _imc_head(y, self._model_drive_part(), self._mix, c.w, c.v_buf, c.r_buf, c.power, c.diverged, c.u_pre,
+                      c._ist, c._par, self._d_hat, self._ref)
+            c._filter()
+            self.pos_u = c._finish(self.u_buf, self.pos_u, DRIVE_LIMIT_V)
+            return c._u
+        c.adapt(y)
         d_hat = self.disturbance_estimate(y)
         ref = d_hat if self.reference == "all" else d_hat @ self._ref_mix
         if self.whiten_order:
             ref = self._whiten(ref)
-        self.core.push_reference(ref)
-        u = self.core.output()
-        self.u_hist.push(np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V))
+        u = c.push_reference(ref)
+        self.pos_u = _imc_push(u, self.u_buf, self.pos_u, DRIVE_LIMIT_V)
         return u
 
     def info(self) -> dict:

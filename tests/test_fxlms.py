@@ -106,11 +106,13 @@ def test_feedback_fxlms_cancels_a_tonal_disturbance_from_the_sensors_only():
     assert ms(run, 6000) < 0.01 * ms(unc, 6000)
 
 
+@pytest.mark.parametrize("precondition", [False, True])
 @pytest.mark.parametrize("cls", [FxLMS, FeedbackFxLMS])
-def test_frozen_realisation_reproduces_the_frozen_controller(cls):
+def test_frozen_realisation_reproduces_the_frozen_controller(cls, precondition):
+    """The frozen controller's state space (pre-filter folded in) gives the kernels' drives."""
     w = known_plant()
     x0 = white_reference(3000, seed=9)
-    ctrl = cls(DesignContext(options={"taps": 6, "mu": 0.02}), secondary_path=w[:, 1:])
+    ctrl = cls(DesignContext(options={"taps": 6, "mu": 0.02, "precondition": precondition}), secondary_path=w[:, 1:])
     run_loop(FIRPlant(w), ctrl, x0)
     learned = ctrl.core.w.copy()
     assert np.abs(learned).max() > 0
@@ -180,3 +182,78 @@ def test_frozen_whitened_controller_is_its_effective_imc_filters():
         np.testing.assert_allclose(got, want, atol=1e-10)
         u_hist = np.roll(u_hist, 1, axis=0)
         u_hist[0] = np.clip(got, -2.0, 2.0)
+
+
+def textbook_nfxlms(s_hat, taps, mu, mu_final, decay_samples, leakage, x0, errors):
+    """Plain-numpy multichannel NFxLMS, written from the formulas (the oracle for the numba kernels):
+    u_a(n) = sum_k w[k, a] x0(n - k); before pushing x0(n) adapt with e = ``errors[n]`` once the windows
+    are full: w <- (1 - leakage) w - mu_n / (eps + ||R||^2) sum_j e_j R[:, j, :] with R[k, j, a] =
+    (s_ja * x0)(n - 1 - k); mu_n = mu_final + (mu - mu_final) exp(-n_adapt / decay_samples)."""
+    n_sec = s_hat.shape[2]
+    x_hist = np.zeros(max(taps, n_sec))
+    r_hist = np.zeros((taps, 4, 4))
+    w = np.zeros((taps, 4))
+    u = np.zeros((len(x0), 4))
+    adapted = 0
+    for n, x in enumerate(x0):
+        if n >= taps + n_sec:
+            mu_n = mu_final + (mu - mu_final) * np.exp(-adapted / decay_samples)
+            step = mu_n / (1e-6 + np.sum(r_hist ** 2))
+            w = (1 - leakage) * w - step * np.einsum("j,kja->ka", errors[n], r_hist)
+            adapted += 1
+        x_hist = np.concatenate([[x], x_hist[:-1]])
+        r_hist = np.concatenate([np.einsum("jam,m->ja", s_hat, x_hist[:n_sec])[None], r_hist[:-1]])
+        u[n] = x_hist[:taps] @ w
+    return u, w
+
+
+@pytest.mark.parametrize("filter_dtype, rtol", [(np.float64, 1e-9), (np.float32, 1e-4)])
+def test_the_kernels_compute_the_textbook_nfxlms(monkeypatch, filter_dtype, rtol):
+    """The batched numba kernels (ring buffers, running power, step-size schedule, leakage) give the
+    drives of the formulas to round-off, on a 50-tap random secondary path and open-loop errors; with the
+    default float32 filtered-reference product, to 1e-4 relative."""
+    from agents.fxlms import FxLMSCore
+
+    monkeypatch.setattr(FxLMSCore, "FILTER_DTYPE", filter_dtype)
+    rng = np.random.default_rng(5)
+    s_hat = rng.normal(0, 0.2, (4, 4, 50))
+    n, taps = 1500, 8
+    x0 = rng.standard_normal(n)
+    errors = 0.1 * rng.standard_normal((n, 4))
+    opts = {"taps": taps, "mu": 0.05, "mu_final": 0.01, "mu_decay_s": 0.2, "leakage": 1e-4}
+    ctrl = FxLMS(DesignContext(options=opts), secondary_path=s_hat)
+    got = np.stack([ctrl.step(errors[k][None], x0[k:k + 1])[0] for k in range(n)])
+    want, w_want = textbook_nfxlms(s_hat, taps, 0.05, 0.01, 200.0, 1e-4, x0, errors)
+    assert np.abs(want).max() > 1e-3            # the filters did move
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(got, want, rtol=0, atol=rtol * scale)
+    np.testing.assert_allclose(ctrl.frozen_filters()[0], w_want.T, rtol=0, atol=rtol * np.abs(w_want).max())
+
+
+@pytest.mark.parametrize("cls", [FxLMS, FeedbackFxLMS])
+def test_batch_rows_are_independent_and_repeat_bit_for_bit(cls):
+    """Row r of a batched run is the single-row run of row r's exciter to round-off (the kernels never mix
+    rows; the float32 filtered-reference product may sum in another order for another batch size), and a
+    second run repeats the first bit for bit."""
+    w = known_plant()
+    t = np.arange(3000) / 1000.0
+    x0 = np.stack([0.3 * np.sin(2 * np.pi * f * t) + 0.05 * np.random.default_rng(k).standard_normal(t.size)
+                   for k, f in enumerate((52.0, 55.0, 58.0))])
+    ctx = DesignContext(batch_size=3, options={"taps": 8, "mu": 0.05})
+    batched = run_loop(FIRPlant(w, batch_size=3), cls(ctx, secondary_path=w[:, 1:]), x0)
+    again = run_loop(FIRPlant(w, batch_size=3), cls(ctx, secondary_path=w[:, 1:]), x0)
+    single = run_loop(FIRPlant(w), cls(DesignContext(options=ctx.options), secondary_path=w[:, 1:]), x0[1:2])
+    assert np.abs(batched.drives).max() > 0.01
+    assert np.array_equal(batched.drives, again.drives)
+    np.testing.assert_allclose(batched.drives[1], single.drives[0], rtol=0, atol=1e-6 * np.abs(single.drives).max())
+
+
+def test_step_size_schedule_reaches_mu_final():
+    w = known_plant()
+    opts = {"taps": 8, "mu": 0.1, "mu_final": 0.01, "mu_decay_s": 0.5}
+    ctrl = FeedbackFxLMS(DesignContext(options=opts), secondary_path=w[:, 1:])
+    run_loop(FIRPlant(w), ctrl, white_reference(2000))
+    adapted = 2000 - ctrl.core.warm_steps
+    assert ctrl.core.mu_now == pytest.approx(0.01 + 0.09 * np.exp(-adapted / 500.0), rel=1e-9)
+    with pytest.raises(BadInput, match="mu_final and mu_decay_s"):
+        FxLMS(DesignContext(options={"mu_decay_s": -1.0}))
