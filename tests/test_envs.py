@@ -29,29 +29,32 @@ def test_check_env_specs_passes_for_every_plant_kind(plant):
     assert env.observation_spec["observation"].shape[-1] == OBS_DIM == 200
 
 
-def test_fir_env_equals_the_numpy_plant_from_a_steady_state_start():
+@pytest.mark.parametrize("batch", [2, 520])  # 520: the plant's compiled kernel and blocked history
+def test_fir_env_equals_the_numpy_plant_from_a_steady_state_start(batch):
     """The episode starts with the exciter already running (past N+50 samples), actuators off; then
-    each step equals the numpy FIR plant, and reward = -(sum of squared sensors)."""
+    each step equals the numpy FIR plant, and reward = -(sum of squared sensors). Rows 0 and B-1 are
+    checked against a separate 2-row plant (BLAS path)."""
     from plants.fir import load_fir_plant
 
-    env = make_env("fir", batch_size=2, scenario="sim1", seed=1, dtype=torch.float64)
+    env = make_env("fir", batch_size=batch, scenario="sim1", seed=1, dtype=torch.float64)
     seen, past = [], []
     orig_next, orig_reset = env._exc.next, env._exc.reset
     env._exc.next = lambda: seen.append(orig_next().copy()) or seen[-1]
     env._exc.reset = lambda *a, **k: past.append(orig_reset(*a, **k)) or past[-1]
     td = env.reset()
+    rows = [0, batch - 1]
     plant = load_fir_plant(batch_size=2)
     drive = np.zeros((2, past[-1].shape[1], 5))
-    drive[:, :, 0] = past[-1]
+    drive[:, :, 0] = past[-1][rows]
     y_past = plant.simulate(drive)  # continues the state like stepping would
-    np.testing.assert_allclose(td["observation"].numpy(), y_past[:, ::-1][:, :50].reshape(2, 200), atol=1e-10)
+    np.testing.assert_allclose(td["observation"].numpy()[rows], y_past[:, ::-1][:, :50].reshape(2, 200), atol=1e-10)
     g = torch.Generator().manual_seed(0)
     for _ in range(80):
-        td["action"] = torch.randn(2, 4, generator=g, dtype=torch.float64) * 0.3
+        td["action"] = torch.randn(batch, 4, generator=g, dtype=torch.float64) * 0.3
         out = env.step(td)
-        y = plant.step(np.concatenate([seen[-1][:, None], td["action"].numpy()], 1))
-        np.testing.assert_allclose(out["next", "observation"][:, :4].numpy(), y, atol=1e-10)
-        np.testing.assert_allclose(out["next", "reward"].numpy()[:, 0], -(y**2).sum(1), atol=1e-10)
+        y = plant.step(np.concatenate([seen[-1][rows, None], td["action"].numpy()[rows]], 1))
+        np.testing.assert_allclose(out["next", "observation"][rows, :4].numpy(), y, atol=1e-10)
+        np.testing.assert_allclose(out["next", "reward"].numpy()[rows, 0], -(y**2).sum(1), atol=1e-10)
         td = out["next"].clone()
 
 
