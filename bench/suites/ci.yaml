@@ -55,7 +55,7 @@ floors:
   # fxlms-fb 53.9 (worst PSD-peak reduction, %), bound 100.0 (mean RMS reduction, %); floors ~10 points below
   - {controller: fxlms, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: fxlms, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 75}
-  - {controller: fxlms-fb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 40}
+  - {controller: fxlms-fb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 47}  # 57.1 since the step schedule (session 2)
   - {controller: lqr, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: lqg, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: bound, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 95}
@@ -64,3 +64,6 @@ floors:
   - {controller: td3, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
   - {controller: sac, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
   - {controller: ddpg, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 70}
+  # the robust clone (measured 2026-12-13, 10 s records: fir/sim1 worst peak 55.6 %, rig/sim1 48.9 %; rig = emulated)
+  - {controller: ddpg-dr, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 45}
+  - {controller: ddpg-dr, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 40}
