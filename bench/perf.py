@@ -120,8 +120,8 @@ def fir_kernel_info() -> dict:
     """How batches are stepped: block width, the batch from which the compiled kernel is used, threads."""
     from plants import fir_kernel
 
-    info = {"block": fir_kernel.BLOCK, "compiled_from_batch": fir_kernel.PARALLEL_MIN_BATCH,
-            "threads_at_8192": fir_kernel.threads_for(8192)}
+    info = {"block": fir_kernel.BLOCK, "compiled_from_batch": fir_kernel.COMPILED_FROM_BATCH,
+            "threads": fir_kernel.compiled_threads()}
     try:
         import numba
 

@@ -10,7 +10,7 @@ rows, the window of the last N samples always one contiguous block of 5N rows. E
 new sample just above the current window and moves the window up by one sample; when the window
 reaches the top of the buffer the newest N-1 samples are copied to the bottom (once every R-N+1 steps).
 A single plant (B = 1) keeps a 1-D history and uses one numpy matrix-vector product; a batch keeps
-one of the histories of ``plants.fir_kernel``: one BLAS product per step below 512 rows, a compiled
+one of the histories of ``plants.fir_kernel``: one BLAS product per step below 2048 rows, a compiled
 kernel on column blocks from there (``avcbench perf`` measures both in the same run). Numerics are those of the direct convolution sum, in the same
 order for every batch layout and thread count (the tests compare stepping with ``np.convolve`` per
 path to 1e-12, and batched with single-plant stepping).

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 BLOCK = 16                 # batch columns per block: 4 outputs x 16 float32 = 8 AVX2 registers
-COMPILED_FROM_BATCH = 512  # below this the compiled kernel's thread hand-off costs more than it saves
+COMPILED_FROM_BATCH = 2048  # below this BLAS is as fast: numba's workqueue wakes its threads per call (~50 us on this VM)
 _OPENBLAS_SINGLE_THREAD_MNK = 4 * 65536  # OpenBLAS gemm runs one thread at or below this m*n*k
 
 
@@ -100,10 +100,12 @@ class BlockedHistory:
             full[:batch] = wt
             self.wt = np.ascontiguousarray(full.reshape(self.nblk, BLOCK, 4, self.k).transpose(0, 3, 2, 1))
         self.threads = compiled_threads()
+        from plants import _fir_numba  # numba is imported only for a large batch (~0.4 s)
+
+        self._nb = _fir_numba
 
     def step(self, p: int, drive: np.ndarray) -> np.ndarray:
-        from plants import _fir_numba as nb  # numba is imported only when a large batch steps (~0.4 s)
-
+        nb = self._nb
         if nb.get_num_threads() != self.threads:
             nb.set_num_threads(self.threads)
         out = np.empty((self.batch, 4), dtype=self.buf.dtype)

@@ -29,7 +29,7 @@ def test_check_env_specs_passes_for_every_plant_kind(plant):
     assert env.observation_spec["observation"].shape[-1] == OBS_DIM == 200
 
 
-@pytest.mark.parametrize("batch", [2, 520])  # 520: the plant's compiled kernel and blocked history
+@pytest.mark.parametrize("batch", [2, 2100])  # 2100: the plant's compiled kernel and blocked history
 def test_fir_env_equals_the_numpy_plant_from_a_steady_state_start(batch):
     """The episode starts with the exciter already running (past N+50 samples), actuators off; then
     each step equals the numpy FIR plant, and reward = -(sum of squared sensors). Rows 0 and B-1 are

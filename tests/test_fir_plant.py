@@ -31,7 +31,7 @@ def shipped():
 T = 3 * RING_TAPS * 50 + 17
 
 
-@pytest.mark.parametrize("batch", [1, 3, 700])  # 700 rows: the compiled kernel, 44 column blocks (the last one partial)
+@pytest.mark.parametrize("batch", [1, 3, 2100])  # 2100 rows: the compiled kernel, 132 column blocks (the last one partial)
 def test_stepping_equals_np_convolve_per_path_shared_weights(shipped, batch):
     drive = np.random.default_rng(batch).uniform(-1, 1, (batch, T, 5))
     y = step_all(FIRPlant(shipped, batch_size=batch), drive)
@@ -41,7 +41,7 @@ def test_stepping_equals_np_convolve_per_path_shared_weights(shipped, batch):
         np.testing.assert_allclose(y[-1:], convolve_reference(shipped, drive[-1:]), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("batch", [1, 4, 37, 520])  # 520: the compiled kernel
+@pytest.mark.parametrize("batch", [1, 4, 37, 2100])  # 2100: the compiled kernel
 def test_stepping_equals_np_convolve_per_path_per_row_weights(shipped, batch):
     rng = np.random.default_rng(10 + batch)
     w = shipped[None] * rng.uniform(0.5, 1.5, (batch, 4, 5, 1)) + 0.01 * rng.standard_normal((batch, 4, 5, 50))
