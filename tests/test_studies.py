@@ -69,9 +69,11 @@ def test_batched_member_records_equal_evaluating_each_member_alone(batched_run):
                          seed=c["seed"]).results[0]
         got = rec["result"]
         assert got["plant"] == c["plant"] and got["seed"] == c["seed"]
-        np.testing.assert_allclose(got["rms"]["controlled"], alone["rms"]["controlled"], rtol=1e-9)
+        # fxlms forms its filtered references by one float32 product per sample: a batch of 3 and a batch
+        # of 1 round that product differently (BLAS blocking), ~1e-9 relative in the scores
+        np.testing.assert_allclose(got["rms"]["controlled"], alone["rms"]["controlled"], rtol=1e-7)
         np.testing.assert_allclose([p["reduction_pct"] for p in got["psd_peaks"]],
-                                   [p["reduction_pct"] for p in alone["psd_peaks"]], rtol=1e-7, atol=1e-9)
+                                   [p["reduction_pct"] for p in alone["psd_peaks"]], rtol=1e-6, atol=1e-7)
         assert rec["batch_wall_s"] >= rec["wall_s"] > 0
 
 
