@@ -10,8 +10,8 @@ Keys (``--json``): the contract's ``plant_steps_per_s`` {"1","64","1024","8192"}
 ``fir`` plant, float32) and ``env_steps_per_s`` {"1","64","1024"} (the TorchRL env
 ``plants.envs.make_env("fir", B)``, one ``step_and_maybe_reset`` per step, TensorDict included; null
 with ``env_error`` when it cannot be built), and: ``plant_steps_per_cpu_s``,
-``plant_steps_per_s_float64``, ``fir_blas_baseline_steps_per_s`` (the same step as one BLAS product,
-for comparison in the same run), ``fir_kernel`` (how batches are stepped), ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
+``plant_steps_per_s_float64``, ``fir_blas_baseline_steps_per_s`` (the plant stepped by its BLAS history
+at every batch size, for comparison in the same run), ``fir_kernel`` (how batches are stepped), ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
 ``gym_env_steps_per_s`` (one ``avcbench/FIR-v0`` env), ``identify_ls_60s_s`` (least squares, all 20
 paths jointly, from one 60 s record) with its split, ``peak_memory_mb_b8192`` (tracemalloc peak while
 building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.evaluate("none", "fir",
@@ -88,32 +88,14 @@ def fir_rates(batches, dtype=np.float32, per_row: bool = False, seconds: float =
 
 
 def blas_baseline_rates(batches, dtype=np.float32, seconds: float = 0.3, repeats: int = 3) -> dict:
-    """{str(B): (wall, cpu)} of the best BLAS formulation of the same step, measured for comparison:
-    a time-major (rows, B) history, the new sample written as 5 rows, then one single-threaded GEMM
-    (4, 5N) @ (5N, B) over the contiguous window (the plant's implementation before the compiled kernel)."""
-    from plants.fir import load_fir_plant
+    """{str(B): (wall, cpu)} of the shipped ``fir`` plant stepped by its BLAS history at every batch size
+    (``FIRPlant(kernel="blas")``: one single-threaded (4, 5N) @ (5N, B) product per step), for comparison
+    with the default in the same run."""
+    from plants.fir import FIRPlant, load_fir_plant
 
-    w = load_fir_plant().weights
-    k = w.shape[-1] * 5
-    wt = np.ascontiguousarray(np.swapaxes(w, -1, -2).reshape(4, k), dtype=dtype)
-    out = {}
-    for b in batches:
-        buf = np.zeros((6 * k, b), dtype=dtype)
-        drives = _drives(b, dtype)
-        state = {"i": 0, "p": 5 * k}
-
-        def step(buf=buf, drives=drives, state=state):
-            p = state["p"] - 5
-            if p < 0:
-                buf[5 * k + 5:] = buf[:k - 5]
-                p = 5 * k
-            state["p"] = p
-            state["i"] = (state["i"] + 1) % len(drives)
-            buf[p:p + 5] = drives[state["i"]].T
-            return (wt @ buf[p:p + k]).T
-
-        out[str(b)] = _rate(step, b, seconds, repeats)
-    return out
+    nominal = load_fir_plant().weights
+    return {str(b): _rate(_cycle(FIRPlant(nominal, batch_size=b, dtype=dtype, kernel="blas"), _drives(b, dtype)),
+                          b, seconds, repeats) for b in batches}
 
 
 def fir_kernel_info() -> dict:

@@ -31,10 +31,11 @@ _SIMULATE_ROWS_ELEMENTS = 1 << 20  # simulate(): batch rows per FFT block x FFT 
 
 
 class FIRPlant(Plant):
-    """Batched MIMO FIR plant. ``weights``: (4, 5, N) shared, or (B, 4, 5, N) one per batch row."""
+    """Batched MIMO FIR plant. ``weights``: (4, 5, N) shared, or (B, 4, 5, N) one per batch row.
+    ``kernel`` (B > 1): "auto" (by batch size), "blas" or "compiled" (see ``plants.fir_kernel``)."""
 
     def __init__(self, weights: np.ndarray, batch_size: int | None = None, dtype=np.float64,
-                 name: str = "fir", fs_hz: float = 1000.0):
+                 name: str = "fir", fs_hz: float = 1000.0, kernel: str = "auto"):
         w = np.asarray(weights, dtype=np.float64)
         if w.ndim == 3:
             shared = True
@@ -68,7 +69,7 @@ class FIRPlant(Plant):
             from plants.fir_kernel import make_history
 
             self._col = None
-            self._hist = make_history(b, self._rows, wt, shared, self.dtype)
+            self._hist = make_history(b, self._rows, wt, shared, self.dtype, kernel)
 
     # -- stepping ----------------------------------------------------------------------------
     def reset(self, mask=None) -> None:

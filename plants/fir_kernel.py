@@ -27,10 +27,16 @@ COMPILED_FROM_BATCH = 2048  # below this BLAS is as fast: numba's workqueue wake
 _OPENBLAS_SINGLE_THREAD_MNK = 4 * 65536  # OpenBLAS gemm runs one thread at or below this m*n*k
 
 
-def make_history(batch: int, rows: int, wt: np.ndarray, shared: bool, dtype):
-    """The history for ``batch`` plants: ``wt`` (4, 5N) shared or (B, 4, 5N) per row (history-row order)."""
-    cls = BlockedHistory if batch >= COMPILED_FROM_BATCH else GemmHistory
-    return cls(batch, rows, wt, shared, dtype)
+KERNELS = ("auto", "blas", "compiled")
+
+
+def make_history(batch: int, rows: int, wt: np.ndarray, shared: bool, dtype, kernel: str = "auto"):
+    """The history for ``batch`` plants: ``wt`` (4, 5N) shared or (B, 4, 5N) per row (history-row order).
+    ``kernel``: "blas" (``GemmHistory``), "compiled" (``BlockedHistory``) or "auto" (by batch size)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
+    compiled = kernel == "compiled" or (kernel == "auto" and batch >= COMPILED_FROM_BATCH)
+    return (BlockedHistory if compiled else GemmHistory)(batch, rows, wt, shared, dtype)
 
 
 def compiled_threads() -> int:

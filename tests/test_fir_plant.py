@@ -52,21 +52,19 @@ def test_stepping_equals_np_convolve_per_path_per_row_weights(shipped, batch):
 
 
 @pytest.mark.parametrize("per_row", [False, True])
-def test_compiled_kernel_is_bit_identical_for_any_thread_count_and_row_position(shipped, per_row, monkeypatch):
+def test_compiled_kernel_is_bit_identical_for_any_thread_count_and_row_position(shipped, per_row):
     """Row r of a batch of 600 (compiled kernel) gives exactly what it gives in a batch of 16 rows, on 1
     or 2 threads, and the single-plant result to float32 rounding."""
     import numba
 
     from plants import fir_kernel
-
-    monkeypatch.setattr(fir_kernel, "COMPILED_FROM_BATCH", 1)  # the compiled kernel for every batch size
     rng = np.random.default_rng(7)
     w = shipped[None] * rng.uniform(0.5, 1.5, (600, 4, 5, 1)) if per_row else shipped
     drive = rng.uniform(-1, 1, (600, 400, 5)).astype(np.float32)
 
     def run(rows, threads):
         plant = FIRPlant(w[rows] if per_row else shipped, batch_size=None if per_row else len(rows),
-                         dtype=np.float32)
+                         dtype=np.float32, kernel="compiled")
         assert isinstance(plant._hist, fir_kernel.BlockedHistory)
         plant._hist.threads = threads
         return step_all(plant, drive[rows])
@@ -142,3 +140,12 @@ def test_rig_row_blocks_do_not_change_its_numerics():
     whole._chunk_rows = 10**9
     want = np.stack([whole.step(d) for d in drive], axis=1)
     np.testing.assert_array_equal(ys, want)
+
+
+def test_blas_and_compiled_histories_agree_and_an_unknown_kernel_is_refused(shipped):
+    drive = np.random.default_rng(8).uniform(-1, 1, (40, 300, 5))
+    blas = step_all(FIRPlant(shipped, batch_size=40, kernel="blas"), drive)
+    compiled = step_all(FIRPlant(shipped, batch_size=40, kernel="compiled"), drive)
+    np.testing.assert_allclose(compiled, blas, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="kernel"):
+        FIRPlant(shipped, batch_size=4, kernel="gpu")
