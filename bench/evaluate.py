@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, Controller, DesignContext
@@ -20,6 +21,45 @@ from bench import metrics
 from plants.errors import BadInput
 
 UNBOUNDED_V = 50.0  # sensor volts beyond which a loop counts as unbounded (ADC range is +-10 V)
+
+
+# The loop's per-sample bookkeeping in two compiled calls (a dozen numpy calls cost ~30 us per sample at
+# B = 64 on the 2-core VM, more than the plant step). Same arithmetic as plain numpy: casts, clips, compares.
+@numba.njit(cache=True, nogil=True)
+def _apply_drive(u, n, drives, fn, x0n, stable, limit_v):
+    """u(n) (B, 4) as commanded -> drives[:, n] (non-finite entries set to 0, their rows marked unstable)
+    and the plant's drive fn (B, 5) = [x0(n), clip(u(n), +-limit_v)]."""
+    for b in range(u.shape[0]):
+        fn[b, 0] = x0n[b]
+        for a in range(u.shape[1]):
+            x = np.float64(u[b, a])
+            if not np.isfinite(x):
+                x = 0.0
+                stable[b] = False
+            drives[b, n, a] = x
+            fn[b, a + 1] = min(max(x, -limit_v), limit_v)
+
+
+@numba.njit(cache=True, nogil=True)
+def _store_sensors(y, n, sensors, stable, big_v):
+    """y(n) (B, 4) -> sensors[:, n] and a new C-ordered copy of y (the controller's next input). A row with a
+    non-finite sensor or one at or beyond +-big_v is marked unstable and its samples replaced (NaN -> 0,
+    others clipped to +-big_v). Returns (copy, whether any row is still stable)."""
+    out = np.empty(y.shape, y.dtype)
+    for b in range(y.shape[0]):
+        ok = True
+        for j in range(y.shape[1]):
+            if not abs(y[b, j]) < big_v:       # also NaN
+                ok = False
+        if not ok:
+            stable[b] = False
+        for j in range(y.shape[1]):
+            x = y[b, j]
+            if not ok:
+                x = 0.0 if np.isnan(x) else min(max(x, -big_v), big_v)
+            out[b, j] = x
+            sensors[b, n, j] = x
+    return out, stable.any()
 
 
 @dataclass
@@ -59,36 +99,22 @@ def run_loop(plant, controller: Controller | None, x0: np.ndarray) -> Run:
     drives = np.zeros((b, t, N_ACTUATORS))   # u(n) as commanded (non-finite set to 0), clipped after the loop
     stable = np.ones(b, bool)
     fn = np.zeros((b, 5))                    # the plant's drive at sample n: [x0(n), clip(u(n))]
-    act = fn[:, 1:]
     x0t = np.ascontiguousarray(x0.T)          # (T, B): x0t[n] is one contiguous row
     y_prev = np.zeros((b, 4))
     uses_ref = controller.uses_reference
     lim, big = DRIVE_LIMIT_V, UNBOUNDED_V
-    minimum, maximum = np.minimum, np.maximum
+    shape_u = (b, N_ACTUATORS)
     for n in range(t):
         u = controller.step(y_prev, x0t[n] if uses_ref else None)
-        drives[:, n] = u                      # casts to float64; raises if the shape is wrong
-        un = drives[:, n]
-        s = float(un.sum())
-        if s - s != 0.0:                      # NaN or inf somewhere (one reduction instead of isfinite)
-            bad = ~np.isfinite(un)
-            if bad.any():
-                un[bad] = 0.0
-                stable &= ~bad.any(axis=1)
-        fn[:, 0] = x0t[n]
-        minimum(un, lim, out=act)
-        maximum(act, -lim, out=act)
-        y = plant.step(fn)
-        if not (float(y.max()) < big and float(y.min()) > -big):  # also catches NaN
-            ok = np.isfinite(y).all(axis=1) & (np.abs(y) < big).all(axis=1)
-            stable &= ok
-            y = np.where(ok[:, None], y, np.nan_to_num(np.clip(y, -big, big)))
-            if not stable.any():  # every row unbounded: hold the last sample so scores say so
-                sensors[:, n:] = y[:, None, :]
-                drives[:, n + 1:] = drives[:, n:n + 1]
-                break
-        sensors[:, n] = y
-        y_prev = y
+        if type(u) is not np.ndarray or u.shape != shape_u:
+            drives[:, n] = u                  # raises if the shape is wrong
+            u = drives[:, n]
+        _apply_drive(u, n, drives, fn, x0t[n], stable, lim)
+        y_prev, alive = _store_sensors(plant.step(fn), n, sensors, stable, big)
+        if not alive:                         # every row unbounded: hold the last sample so scores say so
+            sensors[:, n + 1:] = y_prev[:, None, :]
+            drives[:, n + 1:] = drives[:, n:n + 1]
+            break
     clipped = (np.abs(drives) >= lim).any(axis=2).sum(axis=1).astype(float)
     np.clip(drives, -lim, lim, out=drives)
     return Run(x0, sensors, drives, stable, clipped / t, time.perf_counter() - t0, controller.info())

@@ -27,7 +27,10 @@ def reduction_pct(uncontrolled, controlled) -> np.ndarray:
 def psd(x: np.ndarray, fs_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSD along time: x (T, C) V -> (freqs (F,) Hz, P (F, C) V^2/Hz)."""
     nper = min(WELCH_NPERSEG, x.shape[0])
-    return welch(x, fs=fs_hz, window="hann", nperseg=nper, noverlap=nper // 2, axis=0, scaling="density")
+    # time made the contiguous last axis first: Welch along it is ~2x faster than along a strided axis 0
+    xt = np.ascontiguousarray(np.moveaxis(np.asarray(x), 0, -1))
+    f, p = welch(xt, fs=fs_hz, window="hann", nperseg=nper, noverlap=nper // 2, axis=-1, scaling="density")
+    return f, np.moveaxis(p, -1, 0)
 
 
 def peak_in(freqs: np.ndarray, p: np.ndarray, lo_hz: float, hi_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -42,8 +45,9 @@ def peak_in(freqs: np.ndarray, p: np.ndarray, lo_hz: float, hi_hz: float) -> tup
 
 def psd_peaks(unc: np.ndarray, ctl: np.ndarray, fs_hz: float, tones_hz=(), band_hz=(50.0, 60.0)) -> list[dict]:
     """The contract's ``psd_peaks`` list for one run: unc, ctl (T, 4) V."""
-    f, pu = psd(unc, fs_hz)
-    _, pc = psd(ctl, fs_hz)
+    n_ch = unc.shape[1]
+    f, p = psd(np.concatenate([unc, ctl], axis=1), fs_hz)   # one Welch call for both runs
+    pu, pc = p[:, :n_ch], p[:, n_ch:]
     out = []
     n_sensors = unc.shape[1]
     if tones_hz:

@@ -16,7 +16,9 @@ at every batch size, for comparison in the same run), ``fir_kernel`` (how batche
 paths jointly, from one 60 s record) with its split, ``peak_memory_mb_b8192`` (tracemalloc peak while
 building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.evaluate("none", "fir",
 "sim1")`` in process: 35 s at 1 kHz, both runs) and ``evaluate_cli_wall_s`` (the whole command
-``avcbench evaluate none --plant fir --scenario sim1 --json`` in a new process, imports included).
+``avcbench evaluate none --plant fir --scenario sim1 --json`` in a new process, imports included), and
+``controller_timing`` (each classical controller, 30 s of 1 kHz for B = 64 ``fir`` plants under ``sim1``:
+the closed-loop run alone and the whole evaluation; see ``controller_timing``).
 """
 from __future__ import annotations
 
@@ -255,6 +257,30 @@ def evaluate_timing(repeats: int = 3, cli: bool = True) -> dict:
     return out
 
 
+CONTROLLER_TIMING = ("none", "bound", "fxlms", "fxlms-fb", "lqr", "lqg")
+
+
+def controller_timing(names=CONTROLLER_TIMING, batch: int = 64, seconds: float = 30.0, repeats: int = 3) -> dict:
+    """Seconds to run each classical controller for ``seconds`` of 1 kHz on a batch of ``batch`` ``fir``
+    plants under ``sim1`` (issue 4's target: under 5 s), medians of ``repeats``. Per name:
+    ``closed_loop_s`` (the controlled run: controller + plant + loop, ``Run.seconds_wall``) and
+    ``evaluate_s`` (the whole ``bench.evaluate.evaluate`` call: design, the uncontrolled run, the
+    controlled run and the scores of every row). ``none`` is the loop and plant alone."""
+    from bench.evaluate import evaluate
+
+    out = {}
+    for name in names:
+        loop, total = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            ev = evaluate(name, plant="fir", scenario="sim1", seconds=seconds, warmup=0.0, batch=batch)
+            total.append(time.perf_counter() - t0)
+            loop.append(ev.controlled.seconds_wall)
+        out[name] = {"closed_loop_s": float(np.median(loop)), "evaluate_s": float(np.median(total))}
+    return {"controller_timing": out, "controller_timing_setup": f"fir/sim1, B={batch}, {seconds:g} s of 1 kHz, "
+                                                                  f"median of {repeats}"}
+
+
 def machine() -> dict:
     """What the figures were measured on."""
     import platform
@@ -270,7 +296,8 @@ def machine() -> dict:
 
 def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=RIG_BATCHES,
              per_row_batches=PER_ROW_BATCHES, memory_batch: int = 8192, seconds: float = 0.3, repeats: int = 3,
-             identify_seconds: float = 60.0, evaluate: bool = True, cli: bool = True, progress=None) -> dict:
+             identify_seconds: float = 60.0, evaluate: bool = True, cli: bool = True, controllers=CONTROLLER_TIMING,
+             progress=None) -> dict:
     """All figures as one JSON-ready dict (see the module docstring). ``progress(msg)`` reports stages."""
     say = progress or (lambda msg: None)
     report: dict = {"machine": machine(), "seconds_per_repeat": seconds, "repeats": repeats,
@@ -312,6 +339,9 @@ def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=R
     if evaluate:
         say("evaluate none")
         report.update(evaluate_timing(repeats=max(1, min(repeats, 3)), cli=cli))
+    if controllers:
+        say("controllers, 30 s at B = 64")
+        report.update(controller_timing(controllers, repeats=max(1, min(repeats, 3))))
     report["machine"]["loadavg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     return report
 
@@ -346,4 +376,8 @@ def format_report(rep: dict) -> str:
         lines.append(f"evaluate none fir sim1: {rep['evaluate_none_s']:.2f} s in process "
                      f"(loops {rep['evaluate_none_loops_s']:.2f} s)"
                      + (f", {rep['evaluate_cli_wall_s']:.2f} s wall as a command" if "evaluate_cli_wall_s" in rep else ""))
+    if "controller_timing" in rep:
+        lines.append(f"controllers ({rep['controller_timing_setup']}): closed loop | whole evaluate")
+        for name, v in rep["controller_timing"].items():
+            lines.append(f"  {name:>9}: {v['closed_loop_s']:6.2f} s | {v['evaluate_s']:6.2f} s")
     return "\n".join(lines)

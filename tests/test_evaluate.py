@@ -111,3 +111,46 @@ def test_bad_input_exits_2_with_one_line(args, needle):
     assert r.returncode == 2
     lines = [l for l in r.stderr.strip().splitlines() if l]
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+class RunawayPlant:
+    """A fake plant whose rows listed in ``runaway`` answer NaN / +-1e6 V from sample ``at`` on."""
+
+    linear = False
+
+    def __init__(self, batch_size, runaway, at=5):
+        self.batch_size, self.runaway, self.at = batch_size, list(runaway), at
+
+    def reset(self, mask=None):
+        self.n = 0
+
+    def step(self, drive_v):
+        self.n += 1
+        y = np.tile(0.1 * np.arange(1, 5), (self.batch_size, 1)) + drive_v[:, 1:]
+        if self.n > self.at:
+            y[self.runaway, 0] = np.nan
+            y[self.runaway, 1] = 1e6
+            y[self.runaway, 2] = -np.inf
+        return y
+
+
+def test_a_runaway_row_is_marked_unstable_and_held_in_range_while_the_others_go_on():
+    from agents.base import NoControl
+    from bench.evaluate import UNBOUNDED_V, run_loop
+
+    x0 = np.zeros((3, 20))
+    run = run_loop(RunawayPlant(3, runaway=[1]), NoControl(), x0)
+    assert run.stable.tolist() == [True, False, True]
+    np.testing.assert_array_equal(run.sensors[[0, 2]], np.tile(0.1 * np.arange(1, 5), (2, 20, 1)))
+    bad = run.sensors[1, 5:]                          # from the sixth sample on: NaN -> 0, others clipped
+    np.testing.assert_array_equal(bad, np.tile([0.0, UNBOUNDED_V, -UNBOUNDED_V, 0.4], (15, 1)))
+
+
+def test_when_every_row_runs_away_the_loop_stops_and_holds_the_last_sample():
+    from agents.base import NoControl
+    from bench.evaluate import run_loop
+
+    run = run_loop(RunawayPlant(2, runaway=[0, 1], at=3), NoControl(), np.zeros((2, 50)))
+    assert not run.stable.any()
+    assert np.all(run.sensors[:, 3:] == run.sensors[:, 3:4])    # held from the first runaway sample on
+    assert np.isfinite(run.sensors).all()

@@ -48,3 +48,13 @@ def test_perf_refuses_bad_options():
     out = subprocess.run([sys.executable, "-m", "bench.cli", "perf", "--repeats", "0"], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--repeats" in out.stderr
+
+
+def test_perf_times_each_controller_closed_loop_inside_its_whole_evaluation():
+    from bench.perf import controller_timing
+
+    rep = controller_timing(("none", "fxlms"), batch=2, seconds=0.5, repeats=1)
+    assert set(rep["controller_timing"]) == {"none", "fxlms"}
+    for v in rep["controller_timing"].values():
+        assert 0 < v["closed_loop_s"] < v["evaluate_s"]
+    assert "B=2" in rep["controller_timing_setup"]
