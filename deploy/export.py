@@ -123,13 +123,18 @@ def top_controller(results_json_path: str | Path) -> str:
 
 
 def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "avc", steps: int = 10_000,
-                      seed: int = 0) -> dict[str, Any]:
+                      seed: int = 0, weights: str = "f32") -> dict[str, Any]:
     """Export CONTROLLER (a shipped policy name or an actor file) as C sources into ``out_dir``.
 
-    steps: closed-loop test-vector length (>= 1000; 10,000 by default). Returns the manifest (dict)
-    with the list of files written. Raises BadInput for anything that cannot be exported; then nothing
-    is written."""
+    steps: closed-loop test-vector length (>= 1000; 10,000 by default). weights: the MLP kernel's weight
+    storage: ``f32`` (the default: on the reference VM binary16 is 2x slower, see deploy/README.md), ``auto``
+    (binary16 iff every weight is exactly representable in it, else float32), or ``f16`` (refused with
+    BadInput, naming the first inexact weight, when not exact); the linear controllers ignore it.
+    Returns the manifest (dict) with the list of files written. Raises BadInput for anything that cannot
+    be exported; then nothing is written."""
     prefix = cgen.check_prefix(prefix)
+    if weights not in mlp_c.WEIGHT_DTYPES:
+        raise BadInput(f"--weights {weights!r}: expected one of {', '.join(mlp_c.WEIGHT_DTYPES)}")
     if steps < 1000:
         raise BadInput(f"--steps {steps}: at least 1000 closed-loop steps are needed (the ring wraps every 50)")
     if controller in LINEAR_CONTROLLERS:
@@ -137,6 +142,7 @@ def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "av
     path = resolve_actor_path(controller)
     _refuse_stochastic(path)
     actor, meta = load_actor(path)
+    mlp_c.resolve_weights_dtype(actor, weights)  # refuse --weights f16 on an inexact actor before the slow part
     name = str(meta.get("agent", "actor"))
     description = (f"{name} actor MLP {actor.obs_dim} -> {' -> '.join(str(h) for h in actor.hidden)} -> "
                    f"{actor.act_dim} (tanh), from {path.name}")
@@ -144,7 +150,7 @@ def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "av
     provenance = (f"{steps} closed-loop steps of agents.mlp.ActorController (PyTorch {torch.__version__}) "
                   f"from reset on deploy.vectors.TestPlant.random(seed={seed}), 52+55+58 Hz exciter")
     files, manifest = mlp_c.generate(actor, prefix, inputs, drives, description=description,
-                                     vectors_provenance=provenance)
+                                     vectors_provenance=provenance, weights=weights)
     manifest.update({"controller": controller, "source_file": path.name, "seed": seed,
                      "vector_drive_rms_v": float(np.sqrt(np.mean(drives.astype(np.float64) ** 2))),
                      "vector_sensor_rms_v": float(np.sqrt(np.mean(inputs.astype(np.float64) ** 2)))})

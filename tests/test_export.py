@@ -359,3 +359,193 @@ def test_linear_controller_names_pass_the_cli_check_and_unknown_ones_do_not(tmp_
         assert name in dexport.EXPORTABLE
     assert run_cli("export", "lqr", "--out", str(tmp_path / "o")) == 2   # full-state: not deployable
     assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# binary16 weight storage (--weights auto|f16): exact weights, half the bytes
+
+def half_exact_actor_file(folder: Path, hidden, seed: int, name: str) -> Path:
+    """A random actor whose every parameter is a binary16 value (so it exports with binary16 weights)."""
+    torch.manual_seed(seed)
+    actor = ActorMLP(hidden=hidden, obs_scale=20.0)
+    with torch.no_grad():
+        for prm in actor.parameters():
+            prm.copy_(prm.to(torch.float16).to(torch.float32))
+    path = folder / f"{name}.pt"
+    save_actor(path, actor, "ddpg", {"command": "test", "seed": seed})
+    return path
+
+
+@pytest.fixture(scope="module")
+def half_pair(work) -> tuple[Path, Path]:
+    """The same binary16-exact actor (200 -> 24 -> 12 -> 4: panel and dot layers, row tails) exported with
+    binary16 weights (auto) and with float32 weights (the default)."""
+    path = half_exact_actor_file(work, (24, 12), 11, "half")
+    f16, f32 = work / "half_f16", work / "half_f32"
+    m16 = dexport.export_controller(str(path), f16, steps=2000, weights="auto")
+    m32 = dexport.export_controller(str(path), f32, steps=2000)
+    assert (m16["weights_dtype"], m32["weights_dtype"]) == ("f16", "f32")
+    return f16, f32
+
+
+def test_binary16_storage_halves_the_weight_bytes_and_says_so(half_pair):
+    f16, f32 = half_pair
+    m16, m32 = (json.loads((d / "manifest.json").read_text()) for d in half_pair)
+    n_w = 200 * 24 + 24 * 12 + 12 * 4
+    n_b = 24 + 12 + 4
+    assert m16["weights_bytes"] == 2 * n_w + 4 * n_b and m32["weights_bytes"] == 4 * (n_w + n_b)
+    assert m16["weights_f32_bytes"] == m32["weights_bytes"] and m16["model_hash"] == m32["model_hash"]
+    assert '#define AVC_WEIGHTS_DTYPE "f16"' in (f16 / "avc.h").read_text()
+    assert '#define AVC_WEIGHTS_DTYPE "f32"' in (f32 / "avc.h").read_text()
+    assert "static const avc_wt avc_w0[" in (f16 / "avc_weights.h").read_text()
+    assert "typedef uint16_t avc_wt;" in (f16 / "avc_weights.h").read_text()
+    assert not (f32 / "half_check.c").exists()
+
+
+def test_binary16_kernel_computes_exactly_what_the_float32_kernel_computes(half_pair):
+    """Same float32 weights after widening, same sum order: the drives are bit-identical on both paths,
+    and within 1e-5 V of PyTorch; the full test target (with half_check) passes."""
+    lines = {}
+    for folder in half_pair:
+        make(folder, "build/test_O2", "build/test_native")
+        for build in ("test_O2", "test_native"):
+            run = subprocess.run([str(folder / "build" / build)], capture_output=True, text=True, timeout=300)
+            assert run.returncode == 0 and max(errors_reported(run.stdout)) <= TOL_V, run.stdout + run.stderr
+            lines[(folder.name, build)] = re.search(r"max_abs_err_v=\S+ .*per_actuator_v=\S+", run.stdout).group(0)
+    for build in ("test_O2", "test_native"):
+        assert lines[("half_f16", build)] == lines[("half_f32", build)], lines
+    proc = make(half_pair[0], "test")
+    assert proc.stdout.count("checks=passed") == 3 and proc.stdout.count("half_check=passed") == 2, proc.stdout
+    if native_has_avx2():  # F16C comes with -march=native on every AVX2 machine we know of
+        assert "vector_f16c=checked vector_mismatches=0 simd=avx2" in proc.stdout, proc.stdout
+
+
+def test_binary16_kernel_passes_the_sanitizers(half_pair, tmp_path):
+    probe = tmp_path / "p.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    if subprocess.run(["cc", "-fsanitize=address,undefined", str(probe), "-o", str(tmp_path / "p")],
+                      capture_output=True).returncode != 0:
+        pytest.skip("this compiler has no AddressSanitizer/UBSan runtime")
+    proc = make(half_pair[0], "sanitize")
+    assert max(errors_reported(proc.stdout)) <= TOL_V and proc.stdout.count("checks=passed") == 2, proc.stdout
+
+
+def test_half_to_float_matches_numpy_on_all_65536_patterns(half_pair):
+    make(half_pair[0], "build/half_check_O0")
+    dump = subprocess.run([str(half_pair[0] / "build" / "half_check_O0"), "dump"], capture_output=True,
+                          text=True, timeout=120, check=True).stdout.split()
+    got = np.array([int(x, 16) for x in dump], dtype=np.uint32)
+    want = np.arange(65536, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
+    assert got.size == 65536
+    nan = np.isnan(want)
+    assert nan.sum() == 2 * 1023  # 1023 NaN mantissas, both signs
+    assert np.array_equal(got[~nan], want[~nan].view(np.uint32))  # +-0, subnormals, normals, +-inf bit-exact
+    g = got[nan].view(np.float32)
+    assert np.all(np.isnan(g)) and np.array_equal(np.signbit(g), np.signbit(want[nan]))
+    assert np.array_equal((got[nan] >> 13) & 1023, np.arange(65536)[nan] & 1023)  # payload kept
+
+
+@pytest.mark.parametrize("old,new", [("0x1p-24f", "0x1p-23f"),        # subnormals off by 2x
+                                     ("(e + 112u) << 23", "(e + 111u) << 23")])  # normals off by 2x
+def test_a_wrong_half_conversion_fails_half_check(half_pair, tmp_path, old, new):
+    bad = tmp_path / "badhalf"
+    shutil.copytree(half_pair[0], bad, ignore=shutil.ignore_patterns("build"))
+    text = (bad / "avc.c").read_text()
+    assert text.count(old) == 1
+    (bad / "avc.c").write_text(text.replace(old, new))
+    make(bad, "build/half_check_O0")
+    run = subprocess.run([str(bad / "build" / "half_check_O0")], capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0 and "half_check=FAILED" in run.stdout, run.stdout
+
+
+def test_binary16_export_is_deterministic(work, tmp_path):
+    path = half_exact_actor_file(work, (16,), 12, "hdet")
+    for k in (1, 2):
+        dexport.export_controller(str(path), tmp_path / f"run{k}", steps=1000, weights="f16")
+    names = sorted(p.name for p in (tmp_path / "run1").iterdir())
+    match, mismatch, errors = filecmp.cmpfiles(tmp_path / "run1", tmp_path / "run2", names, shallow=False)
+    assert mismatch == [] and errors == [] and "half_check.c" in match
+
+
+def test_weights_f16_on_an_inexact_actor_is_refused_naming_the_tensor(work, tmp_path):
+    from plants.errors import BadInput
+
+    path = actor_file(work, (16, 16), 13, "inexact")
+    with pytest.raises(BadInput, match=r"--weights f16: weight net\.0\.weight\[0, \d+\] = .* not exactly representable"):
+        dexport.export_controller(str(path), tmp_path / "o", weights="f16")
+    with pytest.raises(BadInput, match="--weights 'bf16'"):
+        dexport.export_controller(str(path), tmp_path / "o", weights="bf16")
+    assert not (tmp_path / "o").exists()
+    actor = ActorMLP(hidden=(16,))
+    assert mlp_c.resolve_weights_dtype(actor, "auto") == "f32"        # auto falls back to float32
+    with torch.no_grad():
+        for prm in actor.parameters():
+            prm.copy_(prm.to(torch.float16).to(torch.float32))
+    assert mlp_c.resolve_weights_dtype(actor, "auto") == "f16" and mlp_c.resolve_weights_dtype(actor, "f32") == "f32"
+    with torch.no_grad():
+        actor.net[2].weight[3, 5] = 1.0 + 2.0 ** -12                   # one weight between two binary16 values
+    assert mlp_c.binary16_inexact(actor).startswith("net.2.weight[3, 5]")
+
+
+# ---------------------------------------------------------------------------------------------------
+# python -m deploy.round_weights
+
+def test_round_weights_makes_an_actor_binary16_exact_and_records_how(work, tmp_path):
+    import hashlib
+
+    from agents.mlp import load_actor
+    from deploy import round_weights
+
+    src = actor_file(work, (16, 16), 14, "to_round")
+    torch.manual_seed(0)
+    before, _ = load_actor(src)
+    with torch.no_grad():
+        before.net[0].bias.copy_(torch.linspace(-0.3, 0.3, 16) + 1e-7)  # biases that binary16 cannot hold
+    save_actor(src, before, "ddpg", {"command": "train it", "seed": 14, "wall_time_s": 1.0})
+    dst = tmp_path / "rounded.pt"
+    assert round_weights.main([str(src), "--dtype", "float16", "--out", str(dst)]) == 0
+    after, meta = load_actor(dst)
+    assert mlp_c.binary16_inexact(before) is not None and mlp_c.binary16_inexact(after) is None
+    rec = meta["provenance"]["rounding"]
+    assert rec["source_sha256"] == hashlib.sha256(src.read_bytes()).hexdigest()
+    assert rec["command"].startswith("python -m deploy.round_weights ") and str(dst) in rec["command"]
+    assert meta["provenance"]["command"] == "train it" and meta["agent"] == "ddpg"  # the rest is kept
+    pairs = [(a.double(), b.double()) for (k, a), b in zip(after.state_dict().items(), before.state_dict().values())
+             if k.endswith("weight")]
+    rel = max(float(((a - b).abs() / b.abs()).max()) for a, b in pairs)
+    assert rec["max_rel_change"] == pytest.approx(rel, rel=1e-6)
+    for a, b in pairs:  # nearest binary16: half an ulp, relative in the normal range, absolute below it
+        normal = b.abs() >= 2.0 ** -14
+        assert float(((a - b).abs() / b.abs())[normal].max()) <= 2.0 ** -11
+        assert float(torch.cat([(a - b).abs()[~normal], torch.zeros(1, dtype=a.dtype)]).max()) <= 2.0 ** -25
+    assert sum(t["subnormal"] for t in rec["tensors"].values()) > 0  # this random actor has tiny weights
+    assert torch.equal(after.net[0].bias, before.net[0].bias)  # biases stay float32, unchanged
+    # in place, twice: the second pass changes nothing and keeps the first record
+    assert round_weights.main([str(dst), "--out", str(dst)]) == 0
+    again = load_actor(dst)[1]["provenance"]["rounding"]
+    assert again["max_rel_change"] == 0.0 and again["previous"]["source_sha256"] == rec["source_sha256"]
+
+
+def test_round_weights_refuses_overflow_and_bad_files_writing_nothing(work, tmp_path, capsys):
+    from deploy import round_weights
+
+    big = ActorMLP(hidden=(16,))
+    with torch.no_grad():
+        big.net[2].weight[1, 2] = 70000.0  # beyond binary16's 65504
+    src = tmp_path / "big.pt"
+    save_actor(src, big, "ddpg", {"command": "test", "seed": 0})
+    out = tmp_path / "out.pt"
+    assert round_weights.main([str(src), "--out", str(out)]) == 2
+    assert "net.2.weight" in capsys.readouterr().err and not out.exists()
+    assert round_weights.main([str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
+    assert round_weights.main([str(src), "--dtype", "int8", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--dtype 'int8'" in err and not out.exists()
+
+
+def test_the_command_refuses_binary16_storage_of_an_inexact_actor_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "f16"
+    assert run_cli("export", "ddpg", "--out", str(out), "--weights", "f16", "--steps", "1000") == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert len(err) == 1 and "not exactly representable in binary16" in err[0]
+    assert not out.exists()

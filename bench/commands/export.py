@@ -21,8 +21,11 @@ DEFAULT_RESULTS = Path("leaderboard") / "results.json"
 @click.option("--prefix", default="avc", show_default=True, help="C identifier prefix of every exported symbol.")
 @click.option("--steps", default=10_000, show_default=True, type=int, help="Closed-loop test-vector steps.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the test plant and exciter.")
+@click.option("--weights", type=click.Choice(["f32", "auto", "f16"]), default="f32", show_default=True,
+              help="MLP weight storage: f32; auto = binary16 iff every weight is exactly representable; "
+                   "f16 (refused if not exact).")
 @click.option("--json", "as_json", is_flag=True, help="Print the manifest as one JSON document.")
-def command(controller, out_dir, top, results_path, prefix, steps, seed, as_json):
+def command(controller, out_dir, top, results_path, prefix, steps, seed, weights, as_json):
     """Export CONTROLLER (ddpg, td3, sac, ppo, ddpg-dr, td3-dr, an actor file, or the linear fxlms,
     fxlms-fb, lqg: designed on fir, adapted 10 s on fir/sim1 and frozen) as a 1 kHz C99 kernel;
     then `make -C DIR test bench` checks it against PyTorch and times it."""
@@ -41,7 +44,7 @@ def command(controller, out_dir, top, results_path, prefix, steps, seed, as_json
         raise BadInput("missing CONTROLLER (or --top)")
     dexport.check_controller(controller)  # refuse an unknown name before any progress message
     info(f"recording {steps} closed-loop steps of {controller} and generating C sources ...")
-    manifest = export_controller(controller, out_dir, prefix=prefix, steps=steps, seed=seed)
+    manifest = export_controller(controller, out_dir, prefix=prefix, steps=steps, seed=seed, weights=weights)
     if as_json:
         emit_json(manifest)
     else:
