@@ -350,6 +350,7 @@ class FxLMSCore:
         self._r_new = np.empty((b * self.n_ref, N_SENSORS * N_ACTUATORS), self.FILTER_DTYPE)  # newest r(n)
         self._v_lo = np.empty((b * self.n_ref, self.n_sec), self.FILTER_DTYPE)
         self._no_ring = np.zeros((b, 0, N_ACTUATORS))                       # "no drive ring" for _tail
+        self._path_lo = self._path_flat.astype(self.FILTER_DTYPE)          # the shared estimate again
         self._ist[[_POS_V, _POS_R, _STEPS, _ANY_DIV, _POS_P]] = 0
         self._par[_MAX_COEF] = 0.0
         self._par[_MU] = self.mu                 # the step-size schedule starts again
@@ -365,14 +366,32 @@ class FxLMSCore:
         belongs to (rows whose error leaves +-error_limit_v are marked diverged)."""
         _adapt(_f64(e), self.w, self.r_buf, self.power, self.diverged, self._ist, self._par)
 
+    def set_paths(self, paths: np.ndarray) -> None:
+        """Give every batch row its own secondary-path estimate, paths (B, 4 sensors, 4 actuators, N) V/V
+        (N as ``s_hat``'s; no pre-filter), e.g. identified online (``agents.fxlms_id``). ``reset`` returns
+        to the shared ``s_hat``."""
+        p = np.asarray(paths, dtype=np.float64)
+        require(self.pre is None, "per-row secondary paths cannot be combined with a pre-filter")
+        require(p.shape == (self.batch_size, N_SENSORS, N_ACTUATORS, self.n_sec) and np.isfinite(p).all(),
+                f"per-row secondary paths must be finite, of shape {(self.batch_size, N_SENSORS, N_ACTUATORS, self.n_sec)}, "
+                f"got {p.shape}")
+        self._path_lo = np.ascontiguousarray(np.transpose(p, (0, 3, 1, 2)).reshape(self.batch_size, self.n_sec, -1),
+                                             dtype=self.FILTER_DTYPE)                   # (B, N, 4j * 4a)
+
     def _filter(self) -> None:
-        """r(n) of every row and reference channel in one BLAS product: (B n_ref, N) @ (N, 4j * 4a), in
-        float32 (FILTER_DTYPE): the filtered reference only sets the gradient's direction, where 1e-7 relative
-        round-off is far below the LMS gradient noise, and sgemm takes half the time of dgemm (the largest
-        cost of a step). The filters, the drives and the IMC model stay float64."""
+        """r(n) of every row and reference channel in one BLAS product: (B n_ref, N) @ (N, 4j * 4a) (per-row
+        paths: B products (n_ref, N) @ (N, 4j * 4a)), in float32 (FILTER_DTYPE): the filtered reference only
+        sets the gradient's direction, where 1e-7 relative round-off is far below the LMS gradient noise, and
+        sgemm takes half the time of dgemm (the largest cost of a step). The filters, the drives and the IMC
+        model stay float64."""
         pv = int(self._ist[_POS_V])
         np.copyto(self._v_lo, self.v_buf.reshape(self.batch_size * self.n_ref, -1)[:, pv:pv + self.n_sec])
-        np.matmul(self._v_lo, self._path_lo, out=self._r_new)
+        if self._path_lo.ndim == 2:
+            np.matmul(self._v_lo, self._path_lo, out=self._r_new)
+        else:
+            b = self.batch_size
+            np.matmul(self._v_lo.reshape(b, self.n_ref, self.n_sec), self._path_lo,
+                      out=self._r_new.reshape(b, self.n_ref, -1))
 
     def _finish(self, u_buf: np.ndarray, pos_u: int, limit_v: float) -> int:
         """The tail kernel: filtered-reference ring, drives into ``self._u``; returns the drive-ring position."""

@@ -25,6 +25,7 @@ BUILTIN: dict[str, str] = {
     "none": "agents.base:NoControl",
     "fxlms": "agents.fxlms:FxLMS",
     "fxlms-fb": "agents.fxlms_fb:FeedbackFxLMS",
+    "fxlms-id": "agents.fxlms_id:IdentifiedFxLMS",
     "lqr": "agents.lqr:LQR",
     "lqg": "agents.lqr:LQG",
     "bound": "agents.bound:Bound",

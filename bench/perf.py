@@ -257,7 +257,7 @@ def evaluate_timing(repeats: int = 3, cli: bool = True) -> dict:
     return out
 
 
-CONTROLLER_TIMING = ("none", "bound", "fxlms", "fxlms-fb", "lqr", "lqg")
+CONTROLLER_TIMING = ("none", "bound", "fxlms", "fxlms-fb", "fxlms-id", "lqr", "lqg")
 
 
 def controller_timing(names=CONTROLLER_TIMING, batch: int = 64, seconds: float = 30.0, repeats: int = 3) -> dict:

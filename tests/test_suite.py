@@ -42,7 +42,9 @@ def refused(path, line: int, *words):
 
 def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_tiers():
     s = load_suite("ci")
-    assert [c.label for c in s.controllers] == CONTRACT_CONTROLLERS
+    labels = [c.label for c in s.controllers]
+    assert [c for c in labels if c in CONTRACT_CONTROLLERS] == CONTRACT_CONTROLLERS   # the contract's, in order
+    assert set(labels) - set(CONTRACT_CONTROLLERS) == {"fxlms-id"}                    # and our extension
     assert {"fir", "rig", "ode"} <= set(s.plants)
     assert {p.split(":")[1] for p in s.plants if p.startswith("perturbed:")} == {"easy", "medium", "hard"}
     assert set(s.scenarios) == {"sim1", "exp2", "exp3", "noise"}

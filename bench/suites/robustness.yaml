@@ -15,7 +15,7 @@ require_all: false
 evaluation: {seconds: 10, warmup: 2, model: fir}
 
 grids:
-  - controllers: &controllers [none, fxlms, fxlms-fb, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: &controllers [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
     plants: [fir]
     scenarios: [sim1, exp2, noise]
     seeds: [0]

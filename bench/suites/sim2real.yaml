@@ -28,7 +28,7 @@ define:
 
 grids:
   # (a) designed/trained on fir: the paper's Experiments #1-#3
-  - controllers: [none, fxlms, fxlms-fb, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
     plants: [rig]
     scenarios: [sim1, exp2, exp3]
     seeds: [0]

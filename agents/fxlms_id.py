@@ -1,0 +1,157 @@
+"""``fxlms-id``: feed-forward FxLMS that first identifies the secondary paths of the plant it runs on.
+
+FxLMS converges to the Wiener solution only when its secondary-path estimate is right. With a wrong one
+(any plant but the design model) its fixed point is W = -(S^H S)^-1 S^H d per frequency, S^ the estimate
+and S the truth: an oblique projection of the disturbance, which on this plant's badly conditioned
+paths (singular values 0.88 ... 0.011 at 55 Hz) can *amplify* one sensor while it cancels the others.
+That is `fxlms`'s failure on `perturbed:medium` (relative in-band path error 0.5-0.8): on 15 of 96
+member x scenario cells a sensor got worse, up to -400 % at a tone (leaderboard/robustness.md).
+
+The classical remedy is to identify the secondary paths on the plant itself (online secondary-path
+modelling, Eriksson & Allie 1989; Kuo & Morgan, *Active Noise Control Systems*, ch. 3.4). This controller
+does it in two phases, per batch row:
+
+1. **Identification** (``id_seconds``, 1.5 s): no control; each actuator plays white Gaussian probe noise
+   of ``probe_v`` (0.05 V) RMS, independent across actuators and rows (batch row r seeded by the design
+   context's seed + r, as ``bench.evaluate`` seeds row r's exciter). The controller records the reference x0, its probe drives and the sensors, and fits by ridge
+   least squares y_j(n) = sum_k p_j[k] x0(n-k) + sum_a sum_k s_ja[k] u_a(n-k) with N taps per input (the
+   design model's N). Each input is scaled to unit RMS first, so the ridge ``id_ridge`` (1e-3 of the mean
+   diagonal) shrinks the weak probe columns no more than the strong reference ones. The x0 terms absorb
+   the disturbance, so the probe only has to beat the sensor noise and the model error.
+2. **Control**: multichannel NFxLMS exactly as ``fxlms`` (its options and defaults, shared engine
+   ``agents.fxlms.FxLMSCore``), the reference filtered by that row's identified paths.
+
+It uses what ``fxlms`` uses (the sensors, its own drives and the exciter drive as reference) and nothing
+of the true plant. The probe is vibration too: it is applied before control starts, inside the scored
+window when the warm-up is shorter than ``id_seconds``. ``info()`` adds ``identified``, ``id_seconds``,
+``probe_v`` and ``id_residual_rel`` (median over rows of the fit's residual RMS relative to the sensors'
+RMS during identification).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller, DesignContext
+from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
+from agents.linear_models import parse_options, require
+
+ID_DEFAULTS = dict(FXLMS_DEFAULTS, id_seconds=1.5, probe_v=0.05, id_ridge=1e-3, wiener_start=True,
+                   wiener_ridge=1e-4)
+
+
+def identify_paths(x0: np.ndarray, drives_v: np.ndarray, sensors_v: np.ndarray, taps: int,
+                   ridge: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Ridge least squares of one record: x0 (T,), drives (T, 4), sensors (T, 4) V, sensor n the answer to
+    the drives up to n. Returns (primary (4, taps) V/V: x0 -> sensors, secondary (4 sensors, 4 actuators,
+    taps) V/V, residual RMS / sensor RMS)."""
+    from plants.identify import regressors
+
+    x = np.column_stack([x0, drives_v])                                   # (T, 5)
+    scale = np.sqrt(np.mean(x ** 2, axis=0))
+    scale[scale == 0] = 1.0
+    phi = regressors(x / scale, taps)                                     # (T, 5 taps)
+    gram = phi.T @ phi
+    lam = ridge * np.trace(gram) / gram.shape[0]
+    w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), phi.T @ sensors_v)   # (5 taps, 4)
+    resid = float(np.sqrt(np.mean((sensors_v - phi @ w) ** 2)) / max(np.sqrt(np.mean(sensors_v ** 2)), 1e-300))
+    w = w.T.reshape(N_SENSORS, 5, taps) / scale[None, :, None]
+    return w[:, 0], np.ascontiguousarray(w[:, 1:]), resid
+
+
+class IdentifiedFxLMS(Controller):
+    """Feed-forward NFxLMS on x0 with per-row secondary paths identified online (module docstring).
+
+    Options: ``id_seconds`` (1.5 s), ``probe_v`` (0.05 V RMS per actuator), ``id_ridge`` (1e-3), and every
+    option of ``fxlms`` with its defaults (``precondition`` excepted)."""
+
+    name = "fxlms-id"
+    uses_reference = True
+
+    def __init__(self, ctx: DesignContext | None = None):
+        ctx = ctx or DesignContext()
+        opts = parse_options(self.name, ctx.options, ID_DEFAULTS)
+        require(opts["id_seconds"] > 0, f"{self.name}: option id_seconds must be > 0, got {opts['id_seconds']}")
+        require(0 < opts["probe_v"] <= 0.5, f"{self.name}: option probe_v must lie in (0, 0.5] V, got {opts['probe_v']}")
+        require(opts["id_ridge"] > 0, f"{self.name}: option id_ridge must be > 0, got {opts['id_ridge']}")
+        require(not opts["precondition"], f"{self.name}: option precondition is not supported")
+        core_opts = {k: v for k, v in ctx.options.items() if k in FXLMS_DEFAULTS}
+        _, self.core = _core_from_ctx(self.name, dataclasses.replace(ctx, options=core_opts), FXLMS_DEFAULTS,
+                                      None, n_ref=1)
+        self.options = opts
+        self.n_id = max(4 * self.core.n_sec, int(round(opts["id_seconds"] * ctx.fs_hz)))
+        self.seed = int(ctx.seed)
+        self.reset(ctx.batch_size)
+
+    def reset(self, batch_size: int) -> None:
+        b = int(batch_size)
+        self.core.reset(b)
+        self.n = 0
+        self.identified = False
+        self.id_residual = np.full(b, np.nan)
+        self.paths = None                                   # (B, 4, 4, N) once identified
+        self._x0 = np.zeros((b, self.n_id))
+        # the probe, drawn up front; batch row r from seed (design seed + r), as evaluate seeds row r's exciter
+        self._u = np.stack([self.options["probe_v"] * np.random.default_rng([self.seed + r, 0x1D]).standard_normal(
+            (self.n_id, N_ACTUATORS)) for r in range(b)])
+        self._y = np.zeros((b, self.n_id, N_SENSORS))
+
+    def _identify(self) -> None:
+        b, taps = self._x0.shape[0], self.core.n_sec
+        paths = np.empty((b, N_SENSORS, N_ACTUATORS, taps))
+        primary = np.empty((b, N_SENSORS, taps))
+        for row in range(b):
+            primary[row], paths[row], self.id_residual[row] = identify_paths(
+                self._x0[row], self._u[row], self._y[row], taps, self.options["id_ridge"])
+        self.core.reset(b)
+        self.core.set_paths(paths)
+        if self.options["wiener_start"]:
+            self.core.w[:] = self._wiener_start(primary, paths)
+        self.paths = paths
+        self.identified = True
+        self._x0 = self._u = self._y = None                 # the records are not needed any more
+
+    def _wiener_start(self, primary: np.ndarray, paths: np.ndarray) -> np.ndarray:
+        """Initial filters (B, taps, 4): per row, the causal Wiener solution (``agents.bound``'s least squares,
+        drives kept within the limit) on the identified model, for the reference recorded while identifying.
+        NFxLMS then starts at its own fixed point instead of crawling there along the weak directions."""
+        from agents.bound import limited_wiener
+        from agents.linear_models import plant_responses
+        from plants.fir import FIRPlant
+
+        b, taps_c, n_sec = primary.shape[0], self.core.taps, self.core.n_sec
+        model = FIRPlant(np.concatenate([primary[:, :, None, :], paths], axis=2), batch_size=b)
+        d, resp = plant_responses(model, self._x0)
+        start = min(self._x0.shape[1] // 2, taps_c + 2 * n_sec)
+        w = np.empty((b, taps_c, N_ACTUATORS))
+        for row in range(b):
+            w[row] = limited_wiener(d[row:row + 1], resp[row:row + 1], self._x0[row:row + 1], taps_c, start,
+                                    self.options["wiener_ridge"], 0.95 * DRIVE_LIMIT_V)[0]
+        return w
+
+    def step(self, sensors_v, reference_v=None):
+        require(reference_v is not None, f"{self.name} needs the exciter drive x0 as its reference")
+        x0 = np.asarray(reference_v, dtype=np.float64).reshape(-1)
+        n = self.n
+        self.n += 1
+        if not self.identified:
+            if n > 0:
+                self._y[:, n - 1] = sensors_v
+            if n < self.n_id:
+                self._x0[:, n] = x0
+                return self._u[:, n].copy()
+            self._identify()
+        return self.core.step(sensors_v, x0.reshape(-1, 1))
+
+    def info(self) -> dict:
+        c = self.core
+        res = self.id_residual[np.isfinite(self.id_residual)]
+        return {"diverged": bool(c.diverged.any()), "diverged_rows": int(c.diverged.sum()),
+                "adapting": bool(c.adapting), "max_abs_coef": float(c.max_abs_coef),
+                "identified": bool(self.identified), "id_seconds": float(self.options["id_seconds"]), "probe_v": float(self.options["probe_v"]),
+                "id_residual_rel": float(np.median(res)) if res.size else None, "options": dict(self.options)}
+
+    def frozen_filters(self) -> np.ndarray:
+        """The current control filters (B, 4 actuators, taps): u_a(n) = sum_k f[a, k] x0(n - k)."""
+        return np.transpose(self.core.filters()[:, :, 0, :], (0, 2, 1))

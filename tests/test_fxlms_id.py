@@ -1,0 +1,64 @@
+"""fxlms-id: FxLMS that identifies the secondary paths of the plant it runs on (agents/fxlms_id.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.base import DesignContext
+from agents.fxlms_id import IdentifiedFxLMS, identify_paths
+from bench.evaluate import evaluate
+from plants.errors import BadInput
+from plants.registry import make_plant
+
+MEMBER = "perturbed:medium:21"   # nominal-model fxlms amplifies sensor 2 there (RMS -55 %, a tone -400 %)
+
+
+def test_least_squares_recovers_known_paths_from_a_probe_under_a_tonal_disturbance():
+    rng = np.random.default_rng(3)
+    w = rng.normal(0, 0.2, (4, 5, 10))
+    t = np.arange(3000)
+    x0 = 0.4 * np.sin(2 * np.pi * 0.052 * t) + 0.3 * np.sin(2 * np.pi * 0.058 * t)
+    u = 0.05 * rng.standard_normal((3000, 4))
+    x = np.column_stack([x0, u])
+    y = np.stack([sum(np.convolve(x[:, i], w[j, i])[:3000] for i in range(5)) for j in range(4)], axis=1)
+    y += 1e-4 * rng.standard_normal(y.shape)
+    _, s, resid = identify_paths(x0, u, y, taps=10, ridge=1e-6)
+    assert np.abs(s - w[:, 1:]).max() < 0.02 * np.abs(w[:, 1:]).max()
+    assert resid < 0.01
+
+
+def test_it_identifies_the_member_it_runs_on_not_the_design_model():
+    ctl = IdentifiedFxLMS(DesignContext(plant=MEMBER, seed=21))
+    ev = evaluate(ctl, plant=MEMBER, scenario="sim1", seconds=0.5, warmup=1.5, seed=21)
+    true_s = make_plant(MEMBER).weights[:, 1:]
+    nominal = make_plant("fir").weights[:, 1:]
+    rel = lambda s: float(np.linalg.norm(s - true_s) / np.linalg.norm(true_s))  # noqa: E731
+    assert ctl.identified and ev.results[0]["controller_info"]["identified"]
+    assert rel(ctl.paths[0]) < 0.03                 # measured 0.009
+    assert rel(nominal) > 0.3                       # the model fxlms is given is far off
+
+
+def test_where_nominal_fxlms_amplifies_a_sensor_fxlms_id_reduces_every_sensor():
+    kw = dict(plant=MEMBER, scenario="sim1", seconds=4, warmup=2, seed=21)
+    nominal = evaluate("fxlms", **kw).results[0]
+    identified = evaluate("fxlms-id", **kw).results[0]
+    assert min(nominal["rms"]["reduction_pct"]) < -20
+    assert min(identified["rms"]["reduction_pct"]) > 40
+    assert min(p["reduction_pct"] for p in identified["psd_peaks"]) > 50
+    assert identified["stable"] and not identified["controller_info"]["diverged"]
+
+
+def test_batch_row_r_is_the_run_alone_with_seed_r():
+    batch = evaluate("fxlms-id", plant="perturbed:easy", scenario="sim1", seconds=1, warmup=1.5, batch=2)
+    alone = evaluate("fxlms-id", plant="perturbed:easy:1", scenario="sim1", seconds=1, warmup=1.5, seed=1)
+    np.testing.assert_allclose(batch.controlled.sensors[1], alone.controlled.sensors[0], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("option, value, needle", [
+    ("id_seconds", 0.0, "id_seconds"), ("probe_v", 0.0, "probe_v"), ("probe_v", 3.0, "probe_v"),
+    ("id_ridge", -1.0, "id_ridge"), ("precondition", True, "precondition"), ("mu", -1.0, "mu"),
+    ("probe", 0.1, "unknown option 'probe'"),
+])
+def test_bad_options_are_refused_with_their_name(option, value, needle):
+    with pytest.raises(BadInput, match=needle):
+        IdentifiedFxLMS(DesignContext(options={option: value}))
