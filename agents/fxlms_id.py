@@ -18,8 +18,18 @@ does it in two phases, per batch row:
    design model's N). Each input is scaled to unit RMS first, so the ridge ``id_ridge`` (1e-3 of the mean
    diagonal) shrinks the weak probe columns no more than the strong reference ones. The x0 terms absorb
    the disturbance, so the probe only has to beat the sensor noise and the model error.
-2. **Control**: multichannel NFxLMS exactly as ``fxlms`` (its options and defaults, shared engine
-   ``agents.fxlms.FxLMSCore``), the reference filtered by that row's identified paths.
+2. **Design** (``wiener_start``): the causal Wiener filters of the identified model for the recorded
+   reference (``agents.bound``'s effort-limited least squares, drives within 0.95 x 2 V), so that NFxLMS
+   starts at its fixed point instead of crawling there along the weak directions (with exact paths, plain
+   NFxLMS still amplified a sensor for 30 s on some members). **No harm**: minimising the *sum* of the
+   sensors' powers may let one sensor grow (where the drives saturate even the oracle ``bound`` does:
+   perturbed:medium:13, sensor 3 at 55 Hz, -41 %). So the design checks, on the identified model, each
+   sensor's predicted RMS and 50-60 Hz spectrum against its uncontrolled one; while a sensor is predicted
+   above ``no_harm_ratio`` (0.8) of its uncontrolled amplitude, its weight in the least squares is raised
+   4x (at most ``no_harm_iterations``, 8, rounds).
+3. **Control**: multichannel NFxLMS as ``fxlms`` (its options and defaults, shared engine
+   ``agents.fxlms.FxLMSCore``) on the weighted error (the design's sensor weights, largest 1), the reference
+   filtered by that row's identified paths.
 
 It uses what ``fxlms`` uses (the sensors, its own drives and the exciter drive as reference) and nothing
 of the true plant. The probe is vibration too: it is applied before control starts, inside the scored
@@ -38,7 +48,28 @@ from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
 from agents.linear_models import parse_options, require
 
 ID_DEFAULTS = dict(FXLMS_DEFAULTS, id_seconds=1.5, probe_v=0.05, id_ridge=1e-3, wiener_start=True,
-                   wiener_ridge=1e-4)
+                   wiener_ridge=1e-4, no_harm_iterations=8, no_harm_ratio=0.8)
+
+
+def _predicted_worsening(d: np.ndarray, resp: np.ndarray, w: np.ndarray, start: int) -> np.ndarray:
+    """Per sensor, the worst ratio controlled / uncontrolled that the model predicts for filters w (taps, 4)
+    on its design record: the larger of the RMS ratio and the largest ratio of Hann-windowed spectra over the
+    50-60 Hz bins where the uncontrolled spectrum is within 30 dB of its band maximum (amplitudes, not
+    powers). d (T', 4) from ``start``, resp (T, 4 actuators, 4 sensors)."""
+    from scipy.signal import lfilter
+
+    e = d.copy()
+    for a in range(N_ACTUATORS):
+        e += lfilter(w[:, a], [1.0], resp[:, a, :], axis=0)[start:]
+    win = np.hanning(len(d))[:, None]
+    fd, fe = np.abs(np.fft.rfft(d * win, axis=0)), np.abs(np.fft.rfft(e * win, axis=0))
+    f = np.fft.rfftfreq(len(d), 1e-3)
+    band = (f >= 50.0) & (f <= 60.0)
+    fd, fe = fd[band], fe[band]
+    sig = fd >= 10 ** (-30 / 20) * fd.max(axis=0, keepdims=True)
+    spec = np.where(sig, fe / np.maximum(fd, 1e-300), 0.0).max(axis=0)
+    rms = np.sqrt(np.mean(e ** 2, axis=0) / np.maximum(np.mean(d ** 2, axis=0), 1e-300))
+    return np.maximum(spec, rms)
 
 
 def identify_paths(x0: np.ndarray, drives_v: np.ndarray, sensors_v: np.ndarray, taps: int,
@@ -63,8 +94,9 @@ def identify_paths(x0: np.ndarray, drives_v: np.ndarray, sensors_v: np.ndarray, 
 class IdentifiedFxLMS(Controller):
     """Feed-forward NFxLMS on x0 with per-row secondary paths identified online (module docstring).
 
-    Options: ``id_seconds`` (1.5 s), ``probe_v`` (0.05 V RMS per actuator), ``id_ridge`` (1e-3), and every
-    option of ``fxlms`` with its defaults (``precondition`` excepted)."""
+    Options: ``id_seconds`` (1.5 s), ``probe_v`` (0.05 V RMS per actuator), ``id_ridge`` (1e-3),
+    ``wiener_start`` (True), ``wiener_ridge`` (1e-4, relative), ``no_harm_iterations`` (8; 0: off),
+    ``no_harm_ratio`` (0.8), and every option of ``fxlms`` with its defaults (``precondition`` excepted)."""
 
     name = "fxlms-id"
     uses_reference = True
@@ -76,6 +108,8 @@ class IdentifiedFxLMS(Controller):
         require(0 < opts["probe_v"] <= 0.5, f"{self.name}: option probe_v must lie in (0, 0.5] V, got {opts['probe_v']}")
         require(opts["id_ridge"] > 0, f"{self.name}: option id_ridge must be > 0, got {opts['id_ridge']}")
         require(not opts["precondition"], f"{self.name}: option precondition is not supported")
+        require(opts["wiener_ridge"] > 0 and opts["no_harm_iterations"] >= 0 and 0 < opts["no_harm_ratio"] <= 1,
+                f"{self.name}: options wiener_ridge > 0, no_harm_iterations >= 0, 0 < no_harm_ratio <= 1 required")
         core_opts = {k: v for k, v in ctx.options.items() if k in FXLMS_DEFAULTS}
         _, self.core = _core_from_ctx(self.name, dataclasses.replace(ctx, options=core_opts), FXLMS_DEFAULTS,
                                       None, n_ref=1)
@@ -91,6 +125,7 @@ class IdentifiedFxLMS(Controller):
         self.identified = False
         self.id_residual = np.full(b, np.nan)
         self.paths = None                                   # (B, 4, 4, N) once identified
+        self.sensor_weights = None                          # (B, 4) error weights of the no-harm design
         self._x0 = np.zeros((b, self.n_id))
         # the probe, drawn up front; batch row r from seed (design seed + r), as evaluate seeds row r's exciter
         self._u = np.stack([self.options["probe_v"] * np.random.default_rng([self.seed + r, 0x1D]).standard_normal(
@@ -125,9 +160,18 @@ class IdentifiedFxLMS(Controller):
         d, resp = plant_responses(model, self._x0)
         start = min(self._x0.shape[1] // 2, taps_c + 2 * n_sec)
         w = np.empty((b, taps_c, N_ACTUATORS))
+        self.sensor_weights = np.ones((b, N_SENSORS))
         for row in range(b):
-            w[row] = limited_wiener(d[row:row + 1], resp[row:row + 1], self._x0[row:row + 1], taps_c, start,
-                                    self.options["wiener_ridge"], 0.95 * DRIVE_LIMIT_V)[0]
+            lam = np.ones(N_SENSORS)
+            for _ in range(self.options["no_harm_iterations"] + 1):
+                sw = np.sqrt(lam)
+                w[row] = limited_wiener(d[row:row + 1] * sw, resp[row:row + 1] * sw, self._x0[row:row + 1], taps_c,
+                                        start, self.options["wiener_ridge"], 0.95 * DRIVE_LIMIT_V)[0]
+                worse = _predicted_worsening(d[row, start:], resp[row], w[row], start)
+                if not (worse > self.options["no_harm_ratio"]).any():
+                    break
+                lam = np.where(worse > self.options["no_harm_ratio"], lam * 4.0, lam)
+            self.sensor_weights[row] = lam / lam.max()
         return w
 
     def step(self, sensors_v, reference_v=None):
@@ -142,7 +186,10 @@ class IdentifiedFxLMS(Controller):
                 self._x0[:, n] = x0
                 return self._u[:, n].copy()
             self._identify()
-        return self.core.step(sensors_v, x0.reshape(-1, 1))
+        e = np.asarray(sensors_v, dtype=np.float64)
+        if self.sensor_weights is not None:
+            e = e * self.sensor_weights          # NFxLMS on the weighted error sum_j lam_j e_j^2
+        return self.core.step(e, x0.reshape(-1, 1))
 
     def info(self) -> dict:
         c = self.core

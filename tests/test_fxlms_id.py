@@ -62,3 +62,17 @@ def test_batch_row_r_is_the_run_alone_with_seed_r():
 def test_bad_options_are_refused_with_their_name(option, value, needle):
     with pytest.raises(BadInput, match=needle):
         IdentifiedFxLMS(DesignContext(options={option: value}))
+
+
+def test_it_does_no_harm_where_the_effort_limited_optimum_worsens_a_sensor():
+    """perturbed:medium:13 needs more than +-2 V to cancel its tones: the oracle's effort-limited Wiener
+    solution (bound) lets sensor 3 grow at 55 Hz; fxlms-id's design reweights the sensors its identified
+    model predicts to grow, so no sensor and no tone gets worse."""
+    kw = dict(plant="perturbed:medium:13", scenario="sim1", seconds=10, warmup=2, seed=13)
+    oracle = evaluate("bound", **kw).results[0]
+    ours = evaluate("fxlms-id", **kw)
+    res = ours.results[0]
+    assert min(p["reduction_pct"] for p in oracle["psd_peaks"]) < -10
+    assert min(p["reduction_pct"] for p in res["psd_peaks"]) > 0
+    assert min(res["rms"]["reduction_pct"]) > 0
+    assert ours.controlled.info["identified"]
