@@ -9,7 +9,8 @@ the CPU figure much less, and ``machine.loadavg_1min`` says how loaded the machi
 Keys (``--json``): the contract's ``plant_steps_per_s`` {"1","64","1024","8192"} (shared-weights
 ``fir`` plant, float32) and ``env_steps_per_s`` {"1","64","1024"} (the TorchRL env
 ``plants.envs.make_env("fir", B)``, one ``step_and_maybe_reset`` per step, TensorDict included; null
-with ``env_error`` when it cannot be built), and: ``plant_steps_per_cpu_s``,
+with ``env_error`` when it cannot be built), and: ``env_step_only_steps_per_s`` (the same env, ``env.step``
+alone, no ``step_mdp``/``maybe_reset``), ``plant_steps_per_cpu_s``,
 ``plant_steps_per_s_float64``, ``fir_blas_baseline_steps_per_s`` (the plant stepped by its BLAS history
 at every batch size, for comparison in the same run), ``fir_kernel`` (how batches are stepped), ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
 ``gym_env_steps_per_s`` (one ``avcbench/FIR-v0`` env), ``identify_ls_60s_s`` (least squares, all 20
@@ -128,8 +129,9 @@ def rig_rates(batches, seconds: float = 0.3, repeats: int = 3) -> dict:
     return out
 
 
-def env_rates(batches, seconds: float = 0.3, repeats: int = 3) -> tuple[dict, str | None]:
-    """{str(B): wall plant-steps/s} through the TorchRL env's full step (None where unavailable)."""
+def env_rates(batches, seconds: float = 0.3, repeats: int = 3, mode: str = "step_and_maybe_reset") -> tuple[dict, str | None]:
+    """{str(B): wall plant-steps/s} through the TorchRL env (None where unavailable): one
+    ``step_and_maybe_reset`` per step (what a collector calls), or with ``mode="step"`` ``env.step`` alone."""
     try:
         import torch
 
@@ -147,7 +149,10 @@ def env_rates(batches, seconds: float = 0.3, repeats: int = 3) -> tuple[dict, st
             def step():
                 t = state["td"]
                 t.set("action", action)
-                _, state["td"] = env.step_and_maybe_reset(t)
+                if mode == "step":
+                    state["td"] = env.step(t)["next"]
+                else:
+                    _, state["td"] = env.step_and_maybe_reset(t)
 
             out[str(b)] = _rate(step, b, seconds, repeats, block=8)[0]
         except Exception as exc:
@@ -328,6 +333,7 @@ def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=R
     report["rig_steps_per_s"] = {b: v[0] for b, v in rig_rates(rig_batches, seconds, repeats).items()}
     say("TorchRL env")
     report["env_steps_per_s"], err = env_rates(env_batches, seconds, repeats)
+    report["env_step_only_steps_per_s"], _ = env_rates(env_batches, seconds, repeats, mode="step")
     if err:
         report["env_error"] = err
     say("gymnasium env")
@@ -366,6 +372,7 @@ def format_report(rep: dict) -> str:
     lines.append("rig: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["rig_steps_per_s"].items()))
     lines.append("TorchRL env: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["env_steps_per_s"].items())
                  + (f"  ({rep['env_error']})" if rep.get("env_error") else ""))
+    lines.append("TorchRL env.step only: " + ", ".join(f"B={b} {m(v)}" for b, v in rep.get("env_step_only_steps_per_s", {}).items()))
     lines.append(f"gymnasium env (one plant): {rep['gym_env_steps_per_s'] / 1e3:.1f} k steps/s")
     lines.append(f"LS identification, 20 paths, 60 s: {rep['identify_ls_60s_s']:.2f} s "
                  f"(parts: {', '.join(f'{k} {v:.2f} s' for k, v in rep['identify_ls_60s_parts_s'].items())})")

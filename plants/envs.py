@@ -11,6 +11,9 @@ One env step applies one sample at 1 kHz to B plants at once:
   ``agents.mlp`` expects: ``obs[4*k + j]`` = sensor j+1 at lag k (after the step, lag 0 is y(n));
   at reset it holds the sensors' last 50 samples under the exciter alone (FIR plants: the episode
   starts in the exciter's steady state, actuators off; other plants start from rest, zeros).
+  It is a window into a ring buffer (rows contiguous, row stride 4 * (RING_SLACK + 50) values, so
+  the tensor is not ``is_contiguous()``; ``clone()`` gives a compact copy); the env never writes
+  into a window it has handed out, so kept observations stay valid without copies.
 - Episodes end by truncation after ``max_steps`` steps (default 1e5, the paper's episode); the done
   spec declares ``done``, ``terminated`` (always False: the plant never terminates) and ``truncated``.
   Partial resets arrive as the boolean ``"_reset"`` entry (B, 1).
@@ -45,6 +48,8 @@ OBS_DIM = HISTORY * N_SENSORS
 DRIVE_LIMIT_V = 2.0
 PAPER_EPISODE_STEPS = 100_000
 _CHUNK = 1024  # exciter samples generated per row at a time
+_GEN_ROWS = 64  # exciter rows generated together
+RING_SLACK = 128  # observation ring: steps between two fresh buffers (see ``VibrationEnv._obs_push``)
 
 _OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype"}
 
@@ -58,7 +63,7 @@ class _Exciter:
         self.scen, self.b, self.fs = scenario, batch, fs_hz
         self.k_rand = int(random_tones)
         self.tone_amp_v = tone_amp_v
-        self.t = np.zeros(batch, dtype=np.int64)       # sample index within the row's episode
+        self.t = np.full(batch, -_CHUNK, dtype=np.int64)  # per row: episode sample index of buffer row 0
         n_fixed = len(scenario.tones_hz) if scenario.kind == "tones" else 0
         self.freqs = np.zeros((batch, n_fixed + self.k_rand))
         self.amps = np.zeros_like(self.freqs)
@@ -69,7 +74,7 @@ class _Exciter:
             self.sos = butter(4, list(scenario.band_hz), btype="bandpass", fs=fs_hz, output="sos")
             self.gain = scenario.rms_v / _band_rms(self.sos, fs_hz)
             self.zi = np.zeros((self.sos.shape[0], batch, 2))
-        self.buf = np.zeros((batch, _CHUNK))
+        self.buf = np.zeros((_CHUNK, batch))  # time-major: next() reads one contiguous row
         self.pos = _CHUNK  # force a refill
         self.rng = np.random.default_rng(0)
         self._all = np.arange(batch)
@@ -99,45 +104,66 @@ class _Exciter:
             zi0 = np.zeros((self.sos.shape[0], rows.size, 2))
             _, zi = sosfilt(self.sos, rng.standard_normal((rows.size, burn)), axis=-1, zi=zi0)
             self.zi[:, rows] = zi
-        past = self._gen(rows, np.full(rows.size, -n_past, dtype=np.int64), n_past) if n_past else np.zeros((rows.size, 0))
-        self.t[rows] = 0
+        past = (self._gen(rows, np.full(rows.size, -n_past, dtype=np.int64), n_past).T if n_past
+                else np.zeros((rows.size, 0)))
+        self.t[rows] = -self.pos  # the next sample (buffer row pos) is the episode's sample 0
         # the buffered future samples of the reset rows are stale: regenerate just those rows
         n_left = _CHUNK - self.pos
         if n_left > 0:
-            self.buf[rows, self.pos:] = self._gen(rows, self.t[rows], n_left)
+            self.buf[self.pos:, rows] = self._gen(rows, np.zeros(rows.size, dtype=np.int64), n_left)
         return past
 
-    def _gen(self, rows: np.ndarray, t_start: np.ndarray, n: int) -> np.ndarray:
+    def _gen(self, rows: np.ndarray, t_start: np.ndarray, n: int, out: np.ndarray | None = None) -> np.ndarray:
         """The next ``n`` samples of ``rows`` (starting at per-row sample ``t_start``); advances the
-        noise filter state of those rows. (len(rows), n) V."""
-        from scipy.signal import chirp, sosfilt
+        noise filter state of those rows. (n, len(rows)) V, time-major, written into ``out`` if given.
+        Made in blocks of ``_GEN_ROWS`` rows, which keeps the temporaries in cache; the generator
+        fills row by row, so the draws are the same, in the same order, as for all rows at once."""
+        out = np.empty((n, rows.size)) if out is None else out
+        for r in range(0, rows.size, _GEN_ROWS):
+            blk = slice(r, r + _GEN_ROWS)
+            self._gen_rows(rows[blk], t_start[blk], n, out[:, blk])
+        return out
 
-        t = (t_start[:, None] + np.arange(n)[None, :]) / self.fs
-        x = np.zeros((rows.size, n))
-        if self.freqs.shape[1]:
-            x += np.einsum("bk,bkn->bn", self.amps[rows],
-                           np.sin(2 * np.pi * self.freqs[rows, :, None] * t[:, None, :] + self.phases[rows, :, None]))
+    def _gen_rows(self, rows: np.ndarray, t_start: np.ndarray, n: int, out: np.ndarray) -> None:
+        """``_gen`` for one block of rows into ``out`` (n, len(rows)) V."""
+        from scipy.signal import chirp
+
+        if self.freqs.shape[1] or self.scen.kind == "chirp":
+            t = (t_start[:, None] + np.arange(n)[None, :]) / self.fs
         if self.scen.kind == "band":
-            y, zi = sosfilt(self.sos, self.rng.standard_normal((rows.size, n)), axis=-1, zi=self.zi[:, rows])
-            self.zi[:, rows] = zi
-            x += self.gain * y
+            self._band(rows, self.rng.standard_normal((rows.size, n)), out)
         elif self.scen.kind == "chirp":
             from plants.scenarios import CHIRP_AMP_V
 
             lo, hi = self.scen.band_hz
-            x += CHIRP_AMP_V * chirp(t, f0=lo, t1=10.0, f1=hi, method="linear")
-        return x
+            out[...] = (CHIRP_AMP_V * chirp(t, f0=lo, t1=10.0, f1=hi, method="linear")).T
+        else:
+            out[...] = 0
+        if self.freqs.shape[1]:
+            out += np.einsum("bk,bkn->nb", self.amps[rows],
+                             np.sin(2 * np.pi * self.freqs[rows, :, None] * t[:, None, :] + self.phases[rows, :, None]))
+
+    def _band(self, rows: np.ndarray, w: np.ndarray, out: np.ndarray) -> None:
+        """The band-pass filter run over white noise ``w`` (R, n) from the filter state of ``rows``,
+        scaled to the scenario's RMS, into ``out`` (n, R) V; advances that state."""
+        from scipy.signal import sosfilt
+
+        y, zi = sosfilt(self.sos, w, axis=-1, zi=self.zi[:, rows])
+        self.zi[:, rows] = zi
+        y *= self.gain
+        out[...] = y.T
 
     def _refill(self) -> None:
-        self.buf = self._gen(self._all, self.t, _CHUNK)
+        self.t += self.pos
+        self._gen(self._all, self.t, _CHUNK, out=self.buf)  # in place: next() hands out no lasting view
         self.pos = 0
 
     def next(self) -> np.ndarray:
+        """The exciter drive x0(n) of every row, (B,) float64 V (a view: read it before the next call)."""
         if self.pos >= _CHUNK:
             self._refill()
-        x = self.buf[:, self.pos]
+        x = self.buf[self.pos]
         self.pos += 1
-        self.t += 1
         return x
 
 
@@ -192,15 +218,25 @@ class VibrationEnv(EnvBase):
             # the env's own float32 (or float64) copy of the plant; its compiled batch kernel steps it
             self._fir = FIRPlant(w, batch_size=b if w.ndim == 3 else None,
                                  dtype=np.float64 if dtype == torch.float64 else np.float32, name=self.plant.name)
-            self._drive = np.zeros((b, 5), dtype=self._fir.dtype)
+            self._drive_t = np.zeros((5, b), dtype=self._fir.dtype)
         self._exc = _Exciter(self.scenario, b, self.fs_hz, random_tones, tuple(tone_amp_v))
         # per-step state in numpy (cheaper small ops than torch); a returned tensor shares memory with
-        # the array it came from, so these arrays are replaced, never written in place, once returned
+        # the array it came from, so no entry that was handed out is ever written again
         self._np_dtype = np.float64 if dtype == torch.float64 else np.float32
-        self._s.obs = np.zeros((b, OBS_DIM), dtype=self._np_dtype)
+        self._s.ring = np.zeros((b, 4 * (RING_SLACK + HISTORY)), dtype=self._np_dtype)
+        self._s.p = RING_SLACK  # the window (the observation) is ring[:, 4p : 4p + 200]
+        self._s.obs = self._s.ring[:, 4 * RING_SLACK:]
         self._s.steps = np.zeros((b, 1), dtype=np.int64)
+        self._s.max_count = 0  # max(steps): no row can truncate while max_count + 1 < max_steps
+        self._s.done_t = self._s.done_np = None  # the last step's done (torch, numpy; shared memory)
         if not self._is_fir:
-            self._drive = np.zeros((b, 5))
+            self._drive_t = np.zeros((5, b))
+        # the drives are kept input-major, (5, B) = x0..x4 by row: the action is clipped into one
+        # contiguous block and the FIR history takes the (B, 5) view ``.T`` as one contiguous copy;
+        # the compiled kernel (large B) reads (B, 5) row-major
+        from plants.fir_kernel import BlockedHistory
+
+        self._drive_c = self._is_fir and isinstance(getattr(self._fir, "_hist", None), BlockedHistory)
         self._make_specs()
         self.set_seed(seed)
 
@@ -218,6 +254,34 @@ class VibrationEnv(EnvBase):
             terminated=Bounded(low=0, high=1, shape=(*b, 1), dtype=torch.bool),
             truncated=Bounded(low=0, high=1, shape=(*b, 1), dtype=torch.bool),
             shape=b)
+
+    # -- observation ring ---------------------------------------------------------------------
+    # The observation rows are windows into ``ring`` (B, 4 * (RING_SLACK + 50)): the newest sample
+    # goes just left of the current window and the window moves left by one sample, so a step writes
+    # 4 values per row instead of shifting 200. Nothing a window handed out covers is ever written
+    # again: the step writes left of every window handed out so far, and when the window reaches
+    # column 0 (every RING_SLACK steps) or rows are reset, the window continues in a fresh ring.
+    def _obs_fresh(self) -> None:
+        """Continue in a new ring whose window (at its right end) is a copy of the current one."""
+        ring = np.empty_like(self._s.ring)
+        ring[:, 4 * RING_SLACK:] = self._s.obs
+        self._s.ring, self._s.p = ring, RING_SLACK
+        self._s.obs = ring[:, 4 * RING_SLACK:]
+
+    def _obs_push(self, y: np.ndarray) -> np.ndarray:
+        """Shift the sensors y(n) (B, 4) in as lag 0; returns the new observation (B, 200), a view."""
+        p = self._s.p
+        if p == 0:
+            ring = np.empty_like(self._s.ring)
+            ring[:, 4 * (RING_SLACK + 1):] = self._s.obs[:, :-N_SENSORS]
+            self._s.ring = ring
+            p = RING_SLACK + 1
+        p -= 1
+        ring = self._s.ring
+        ring[:, 4 * p:4 * p + N_SENSORS] = y
+        self._s.p = p
+        obs = self._s.obs = ring[:, 4 * p:4 * p + OBS_DIM]
+        return obs
 
     # -- plant ------------------------------------------------------------------------------
     def _redraw(self, rows: np.ndarray) -> None:
@@ -250,9 +314,9 @@ class VibrationEnv(EnvBase):
         self._fir.set_rows(rows, window=hist)
 
     def _plant_step(self, drive: np.ndarray) -> np.ndarray:
-        """drive (B, 5) V -> sensors (B, 4) V (a new array of the env's dtype)."""
+        """drive (B, 5) V (any memory layout) -> sensors (B, 4) V (a new array of the env's dtype)."""
         if self._is_fir:
-            return self._fir.step(drive)
+            return self._fir.step(np.ascontiguousarray(drive) if self._drive_c else drive)
         return np.asarray(self.plant.step(drive.astype(np.float64, copy=False)), dtype=self._np_dtype)
 
     def _td(self, entries: dict) -> TensorDictBase:
@@ -269,9 +333,10 @@ class VibrationEnv(EnvBase):
         mask = np.ones(self._b, bool) if mask_t is None else mask_t.numpy().astype(bool)
         rows = np.flatnonzero(mask)
         if rows.size:
-            self._s.obs = self._s.obs.copy()  # the last step's observation was handed out: copy on write
+            self._obs_fresh()  # the last step's observation was handed out: copy on write
             self._s.steps = self._s.steps.copy()
             self._s.steps[rows] = 0
+            self._s.max_count = int(self._s.steps.max())
             if self._is_fir:
                 if self._redraw_members:
                     self._redraw(rows)
@@ -281,32 +346,56 @@ class VibrationEnv(EnvBase):
                 self._exc.reset(mask, self._rng)
                 self._s.obs[rows] = 0
         false = np.zeros((self._b, 1), dtype=bool)
-        return self._td({"observation": self._s.obs.copy(), "step_count": self._s.steps.copy(),
+        return self._td({"observation": self._s.obs, "step_count": self._s.steps.copy(),
                          "done": false, "terminated": false.copy(), "truncated": false.copy()})
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         act = tensordict.get("action")
         if act.shape != (self._b, N_ACTUATORS):
             raise BadInput(f"action must have shape ({self._b}, {N_ACTUATORS}), got {tuple(act.shape)}")
-        a = act.detach().numpy()
+        a = (act.detach() if act.requires_grad else act).numpy()
         if not np.isfinite(a).all():
             bad = int(np.flatnonzero(~np.isfinite(a).all(-1))[0])
             raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
-        drive = self._drive
-        drive[:, 0] = self._exc.next()
-        np.clip(a, -DRIVE_LIMIT_V, DRIVE_LIMIT_V, out=drive[:, 1:])
-        y = self._plant_step(drive)
-        obs = np.empty_like(self._s.obs)
-        obs[:, :N_SENSORS] = y
-        obs[:, N_SENSORS:] = self._s.obs[:, :-N_SENSORS]
-        self._s.obs = obs
-        reward = np.einsum("bi,bi->b", y, y)[:, None]
-        np.negative(reward, out=reward)
+        drive_t = self._drive_t
+        drive_t[0] = self._exc.next()
+        np.clip(a.T, -DRIVE_LIMIT_V, DRIVE_LIMIT_V, out=drive_t[1:])
+        y = self._plant_step(drive_t.T)
+        obs = self._obs_push(y)
+        y_t = y.T                       # (4, B); contiguous for the FIR plant's (B, 4) column-major answer
+        reward = np.add.reduce(np.square(y_t), axis=0)
+        reward = np.negative(reward, out=reward).reshape(self._b, 1)
         steps = self._s.steps + 1
         self._s.steps = steps
-        trunc = steps >= self.max_steps
-        return self._td({"observation": obs, "step_count": steps, "reward": reward,
-                         "done": trunc, "terminated": np.zeros_like(trunc), "truncated": trunc.copy()})
+        flags = np.zeros((3, self._b, 1), dtype=bool)  # done, terminated (always False), truncated
+        done = flags[0]
+        self._s.max_count += 1
+        if self._s.max_count >= self.max_steps:  # some row may have reached max_steps
+            np.greater_equal(steps, self.max_steps, out=done)
+            flags[2] = done
+        done_t = self._s.done_t = torch.from_numpy(done)
+        self._s.done_np = done
+        return TensorDict._new_unsafe(
+            {"observation": torch.from_numpy(obs), "step_count": torch.from_numpy(steps),
+             "reward": torch.from_numpy(reward), "done": done_t, "terminated": torch.from_numpy(flags[1]),
+             "truncated": torch.from_numpy(flags[2])},
+            batch_size=self.batch_size, device=self.device)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        """EnvBase's post-step pass reshapes the reward to (B, 1) and adds missing done keys; ``_step``
+        returns exactly that already (``test_step_output_needs_no_post_processing``), so the pass is
+        skipped unless ``run_type_checks`` asks for EnvBase's dtype checks."""
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
+
+    def any_done(self, tensordict: TensorDictBase) -> bool:
+        """EnvBase's ``any_done`` with a shortcut: when ``"done"`` is the very tensor the last step
+        returned, its numpy memory is counted directly (a torch reduction costs ~5 us more)."""
+        done = tensordict.get("done", None)
+        if done is not None and done is self._s.done_t and not np.count_nonzero(self._s.done_np):
+            return False
+        return super().any_done(tensordict)
 
     def _set_seed(self, seed: int | None):
         seed = 0 if seed is None else int(seed)

@@ -152,3 +152,137 @@ def test_random_tones_stay_in_band():
     env = make_env("fir", batch_size=4, scenario="noise", random_tones=2)
     f = env.exciter_info()["freqs_hz"]
     assert f.shape == (4, 2) and np.all((f >= 50) & (f <= 60))
+
+
+@pytest.mark.parametrize("plant", ["fir", "ode"])
+def test_ring_observations_are_the_shifted_window_and_never_change_once_handed_out(plant):
+    """The observation is a window into a ring buffer (plants.envs.RING_SLACK steps per buffer). Over
+    several buffer changes and a partial reset, every observation kept *without* a copy still equals
+    the previous one shifted by one sample, with the step's sensors (whose reward it carries) at lag 0."""
+    from plants.envs import RING_SLACK
+
+    env = make_env(plant, batch_size=3, scenario="noise", seed=2)
+    td = env.reset()
+    g = torch.Generator().manual_seed(1)
+    kept, rewards, reset_at = [td["observation"]], [], 2 * RING_SLACK + 7
+    for n in range(1, 2 * RING_SLACK + 40):
+        if n == reset_at:
+            r = td.clone()
+            r["_reset"] = torch.tensor([[False], [True], [False]])
+            td = env.reset(r)
+            kept[-1] = td["observation"]
+        td["action"] = (torch.rand(3, 4, generator=g) - 0.5) * 0.4
+        out = env.step(td)
+        kept.append(out["next", "observation"])
+        rewards.append(out["next", "reward"])
+        td = out["next"]
+    for n in range(1, len(kept)):
+        rows = [0, 2] if n == reset_at - 1 else [0, 1, 2]  # kept[reset_at - 1]: row 1 after its reset
+        assert torch.equal(kept[n][rows, 4:], kept[n - 1][rows, :-4]), n
+        torch.testing.assert_close(rewards[n - 1][rows, 0], -(kept[n][rows, :4].double() ** 2).sum(1).float())
+    assert torch.equal(kept[reset_at][1, 4:], kept[reset_at - 1][1, :-4])  # row 1 went on from its reset
+    assert not torch.equal(kept[reset_at - 1][1, 4:], kept[reset_at - 2][1, :-4])  # ... which was afresh
+
+
+def test_rollout_without_copies_equals_a_rollout_cloned_at_every_step():
+    """EnvBase.rollout keeps shallow copies of each step and stacks them at the end: no later step may
+    have written into an observation handed out earlier."""
+    from plants.envs import RING_SLACK
+
+    n, max_steps = 2 * RING_SLACK + 20, RING_SLACK + 50
+    actions = torch.zeros(n, 2, 4).uniform_(-0.2, 0.2, generator=torch.Generator().manual_seed(0))
+    ro = make_env("fir", batch_size=2, seed=4, max_steps=max_steps).rollout(n, actions=list(actions),
+                                                                            break_when_any_done=False)
+    env = make_env("fir", batch_size=2, seed=4, max_steps=max_steps)
+    td, obs = env.reset(), []
+    for a in actions:
+        td["action"] = a
+        out, td = env.step_and_maybe_reset(td)
+        obs.append(out["next", "observation"].clone())
+    assert torch.equal(ro["next", "observation"], torch.stack(obs, 1))
+    assert ro["next", "truncated"][:, max_steps - 1].all() and not ro["next", "truncated"][:, max_steps - 2].any()
+
+
+def test_step_output_needs_no_post_processing():
+    """The env skips EnvBase._step_proc_data (reward reshape, completion of missing done keys): on its
+    step output that pass changes nothing, and with run_type_checks on it still runs and passes."""
+    from torchrl.envs import EnvBase
+
+    env = make_env("fir", batch_size=3, max_steps=2)
+    td = env.reset()
+    for _ in range(2):
+        td["action"] = torch.zeros(3, 4)
+        out = env._step(td)
+        ref = EnvBase._step_proc_data(env, out.clone())
+        assert set(ref.keys()) == set(out.keys())
+        for k in ref.keys():
+            assert ref[k].shape == out[k].shape and ref[k].dtype == out[k].dtype and torch.equal(ref[k], out[k])
+        td = env.step(td)["next"]
+    env.run_type_checks = True
+    td["action"] = torch.zeros(3, 4)
+    env.step(td)
+
+
+def test_any_done_shortcut_agrees_with_envbase():
+    from torchrl.envs import EnvBase
+
+    env = make_env("fir", batch_size=3, max_steps=3)
+    td = env.reset()
+    seen = []
+    for _ in range(4):
+        td["action"] = torch.zeros(3, 4)
+        out = env.step(td)
+        nxt = out["next"]
+        for variant in ("as returned", "torch in place", "numpy in place"):
+            probe = nxt.copy()  # shallow: the same done tensor
+            if variant == "torch in place":
+                probe["done"][1] = True
+            elif variant == "numpy in place":
+                probe["done"].numpy()[2] = True
+            expect = EnvBase.any_done(env, probe.clone())
+            assert bool(env.any_done(probe)) == bool(expect), variant
+            seen.append(bool(expect))
+        td = nxt.clone()  # carry on past max_steps without a reset: done stays True from step 3 on
+    assert True in seen and False in seen
+
+
+@pytest.mark.parametrize("batch", [1, 5, 64])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_every_non_finite_action_is_refused(batch, bad):
+    env = make_env("fir", batch_size=batch)
+    td = env.reset()
+    for row, col in [(0, 0), (batch - 1, 3), (batch // 2, 2)]:
+        td["action"] = torch.zeros(batch, 4)
+        td["action"][row, col] = bad
+        with pytest.raises(BadInput, match=f"row {row}"):
+            env.step(td)
+
+
+def test_huge_finite_actions_are_clipped_not_refused():
+    env = make_env("fir", batch_size=2)
+    td = env.reset()
+    td["action"] = torch.tensor([[3e38, -3e38, 0, 0], [5.0, 0, 0, 0]])
+    env.step(td)
+    td = env.reset()
+    td["action"] = torch.tensor([[1e300, 0, 0, 0], [0, 0, 0, -1e300]], dtype=torch.float64)
+    env.step(td)
+    assert np.array_equal(env._drive_t[1:, 0], [2, 0, 0, 0]) and np.array_equal(env._drive_t[1:, 1], [0, 0, 0, -2])
+
+
+
+def test_exciter_made_in_row_blocks_equals_all_rows_at_once(monkeypatch):
+    """The exciter buffer is generated in blocks of _GEN_ROWS rows (cache-sized temporaries); the
+    generator fills row by row, so the signal is the same as one block over every row."""
+    import plants.envs as envs
+
+    def first_steps(gen_rows):
+        monkeypatch.setattr(envs, "_GEN_ROWS", gen_rows)
+        env = make_env("fir", batch_size=150, scenario="noise", seed=3, random_tones=1)
+        td, xs = env.reset(), []
+        for _ in range(envs._CHUNK + 5):  # past one refill
+            xs.append(env._exc.next().copy())
+        return np.stack(xs), td["observation"]
+
+    assert envs._GEN_ROWS < 150
+    (x_blk, o_blk), (x_all, o_all) = first_steps(envs._GEN_ROWS), first_steps(10_000)
+    assert np.array_equal(x_blk, x_all) and torch.equal(o_blk, o_all)
