@@ -27,7 +27,14 @@ does it in two phases, per batch row:
    sensor's predicted RMS and 50-60 Hz spectrum against its uncontrolled one; while a sensor is predicted
    above ``no_harm_ratio`` (0.8) of its uncontrolled amplitude, its weight in the least squares is raised
    4x (at most ``no_harm_iterations``, 8, rounds).
-3. **Control**: multichannel NFxLMS as ``fxlms`` (its options and defaults, shared engine
+3. **Watchdog**: the sensors' mean squares during identification are the row's uncontrolled reference
+   (plus the small probe). While controlling, a running mean square per sensor (time constant
+   ``watchdog_seconds``, 0.5 s) above ``watchdog_ratio`` squared (1.5 in amplitude) times it stops that row
+   for good: filters zeroed, no adaptation, drives 0, reported in ``info()["stopped_rows"]``. An identified
+   model can be wrong where the 50-tap FIR cannot describe the plant (the rig emulator: lightly damped
+   modes ring longer than 50 ms, cubic isolators; the fit's residual is 23 % there against 1 % on FIR
+   plants); there NFxLMS can drift and amplify, and the watchdog turns that into "no control".
+4. **Control**: multichannel NFxLMS as ``fxlms`` (its options and defaults, shared engine
    ``agents.fxlms.FxLMSCore``) on the weighted error (the design's sensor weights, largest 1), the reference
    filtered by that row's identified paths.
 
@@ -48,7 +55,8 @@ from agents.fxlms import FXLMS_DEFAULTS, _core_from_ctx
 from agents.linear_models import parse_options, require
 
 ID_DEFAULTS = dict(FXLMS_DEFAULTS, id_seconds=1.5, probe_v=0.05, id_ridge=1e-3, wiener_start=True,
-                   wiener_ridge=1e-4, no_harm_iterations=8, no_harm_ratio=0.8)
+                   wiener_ridge=1e-4, no_harm_iterations=8, no_harm_ratio=0.8, watchdog_ratio=1.5,
+                   watchdog_seconds=0.5)
 
 
 def _predicted_worsening(d: np.ndarray, resp: np.ndarray, w: np.ndarray, start: int) -> np.ndarray:
@@ -108,6 +116,8 @@ class IdentifiedFxLMS(Controller):
         require(0 < opts["probe_v"] <= 0.5, f"{self.name}: option probe_v must lie in (0, 0.5] V, got {opts['probe_v']}")
         require(opts["id_ridge"] > 0, f"{self.name}: option id_ridge must be > 0, got {opts['id_ridge']}")
         require(not opts["precondition"], f"{self.name}: option precondition is not supported")
+        require(opts["watchdog_ratio"] >= 1 and opts["watchdog_seconds"] > 0,
+                f"{self.name}: options watchdog_ratio >= 1 and watchdog_seconds > 0 required")
         require(opts["wiener_ridge"] > 0 and opts["no_harm_iterations"] >= 0 and 0 < opts["no_harm_ratio"] <= 1,
                 f"{self.name}: options wiener_ridge > 0, no_harm_iterations >= 0, 0 < no_harm_ratio <= 1 required")
         core_opts = {k: v for k, v in ctx.options.items() if k in FXLMS_DEFAULTS}
@@ -116,6 +126,7 @@ class IdentifiedFxLMS(Controller):
         self.options = opts
         self.n_id = max(4 * self.core.n_sec, int(round(opts["id_seconds"] * ctx.fs_hz)))
         self.seed = int(ctx.seed)
+        self.fs_hz = float(ctx.fs_hz)
         self.reset(ctx.batch_size)
 
     def reset(self, batch_size: int) -> None:
@@ -126,6 +137,9 @@ class IdentifiedFxLMS(Controller):
         self.id_residual = np.full(b, np.nan)
         self.paths = None                                   # (B, 4, 4, N) once identified
         self.sensor_weights = None                          # (B, 4) error weights of the no-harm design
+        self._ref_ms = None                                 # (B, 4) V^2: the sensors' mean squares while identifying
+        self._run_ms = None                                 # (B, 4) V^2: their running mean squares since
+        self.stopped = np.zeros(b, bool)                    # rows the watchdog stopped
         self._x0 = np.zeros((b, self.n_id))
         # the probe, drawn up front; batch row r from seed (design seed + r), as evaluate seeds row r's exciter
         self._u = np.stack([self.options["probe_v"] * np.random.default_rng([self.seed + r, 0x1D]).standard_normal(
@@ -143,8 +157,16 @@ class IdentifiedFxLMS(Controller):
         self.core.set_paths(paths)
         if self.options["wiener_start"]:
             self.core.w[:] = self._wiener_start(primary, paths)
+        # the engine's reference history = the recorded reference, so the first drives are the filters' steady
+        # state (from an empty history they would be truncated convolutions: a large start-up transient)
+        for n in range(max(0, self._x0.shape[1] - self.core._lv), self._x0.shape[1]):
+            self.core.push_reference(self._x0[:, n:n + 1])
         self.paths = paths
         self.identified = True
+        self._ref_ms = np.mean(self._y[:, 4 * taps:] ** 2, axis=1)      # skip the records' start-up
+        self._run_ms = self._ref_ms.copy()
+        self._alpha = 1.0 - np.exp(-1.0 / (self.options["watchdog_seconds"] * self.fs_hz))
+        self._limit_ms = self.options["watchdog_ratio"] ** 2 * self._ref_ms
         self._x0 = self._u = self._y = None                 # the records are not needed any more
 
     def _wiener_start(self, primary: np.ndarray, paths: np.ndarray) -> np.ndarray:
@@ -187,6 +209,14 @@ class IdentifiedFxLMS(Controller):
                 return self._u[:, n].copy()
             self._identify()
         e = np.asarray(sensors_v, dtype=np.float64)
+        self._run_ms += self._alpha * (e * e - self._run_ms)
+        over = (self._run_ms > self._limit_ms).any(axis=1)
+        if over.any():
+            new = over & ~self.stopped
+            if new.any():
+                self.stopped |= new
+                self.core.w[new] = 0.0
+                self.core.diverged[new] = True      # the engine then neither adapts nor drives those rows
         if self.sensor_weights is not None:
             e = e * self.sensor_weights          # NFxLMS on the weighted error sum_j lam_j e_j^2
         return self.core.step(e, x0.reshape(-1, 1))
@@ -194,7 +224,9 @@ class IdentifiedFxLMS(Controller):
     def info(self) -> dict:
         c = self.core
         res = self.id_residual[np.isfinite(self.id_residual)]
-        return {"diverged": bool(c.diverged.any()), "diverged_rows": int(c.diverged.sum()),
+        guard = c.diverged & ~self.stopped
+        return {"diverged": bool(guard.any()), "diverged_rows": int(guard.sum()),
+                "stopped_rows": int(self.stopped.sum()),
                 "adapting": bool(c.adapting), "max_abs_coef": float(c.max_abs_coef),
                 "identified": bool(self.identified), "id_seconds": float(self.options["id_seconds"]), "probe_v": float(self.options["probe_v"]),
                 "id_residual_rel": float(np.median(res)) if res.size else None, "options": dict(self.options)}

@@ -76,3 +76,14 @@ def test_it_does_no_harm_where_the_effort_limited_optimum_worsens_a_sensor():
     assert min(p["reduction_pct"] for p in res["psd_peaks"]) > 0
     assert min(res["rms"]["reduction_pct"]) > 0
     assert ours.controlled.info["identified"]
+
+
+def test_where_its_model_is_wrong_the_watchdog_stops_control_instead_of_amplifying():
+    """On the rig emulator under exp2 the 50-tap identified model misses the rig (lightly damped modes,
+    cubic isolators): without the watchdog the loop grew to -45 % RMS; with it the row is stopped."""
+    res = evaluate("fxlms-id", plant="rig", scenario="exp2", seconds=4, warmup=2).results[0]
+    off = evaluate("fxlms-id", plant="rig", scenario="exp2", seconds=4, warmup=2,
+                   options={"watchdog_ratio": 1e6}).results[0]
+    assert res["controller_info"]["stopped_rows"] == 1
+    assert min(res["rms"]["reduction_pct"]) > -1.0
+    assert min(off["rms"]["reduction_pct"]) < -10.0
