@@ -55,6 +55,8 @@ floors:
   # fxlms-fb 53.9 (worst PSD-peak reduction, %), bound 100.0 (mean RMS reduction, %); floors ~10 points below
   - {controller: fxlms, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: fxlms, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 75}
+  - {controller: fxlms-id, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 90}   # 99.8 (session 3)
+  - {controller: fxlms-id, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 50}   # 59.4 (session 3)
   - {controller: fxlms-fb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 47}  # 57.1 since the step schedule (session 2)
   - {controller: lqr, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
   - {controller: lqg, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 85}
