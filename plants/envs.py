@@ -54,6 +54,44 @@ RING_SLACK = 128  # observation ring: steps between two fresh buffers (see ``Vib
 _OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype"}
 
 
+def _kernels():
+    """The step's two compiled passes (numba, imported on first use; serial, no fastmath: the same
+    arithmetic as numpy's clip, square and sum)."""
+    global _check_clip, _push_reward
+    if "_push_reward" in globals():
+        return _check_clip, _push_reward
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def _check_clip(a, drive_t, limit_v):  # pragma: no cover - compiled
+        """a (B, 4) actions -> drive_t[1:] (4, B) clipped to +-limit_v; returns the first row holding a
+        non-finite value (drive_t untouched then), or -1."""
+        for b in range(a.shape[0]):
+            for j in range(a.shape[1]):
+                if not np.isfinite(a[b, j]):
+                    return b
+        for b in range(a.shape[0]):
+            for j in range(a.shape[1]):
+                drive_t[1 + j, b] = min(max(a[b, j], -limit_v), limit_v)
+        return -1
+
+    @numba.njit(cache=True, nogil=True)
+    def _push_reward(y, ring, col, reward):  # pragma: no cover - compiled
+        """y (B, 4) -> ring[:, col:col + 4] (the observation's new lag 0) and reward[:, 0] = -sum_j y_j^2."""
+        for b in range(y.shape[0]):
+            x = y[b, 0]
+            ring[b, col] = x
+            r = x * x                      # in y's precision, in numpy's order: ((y1^2 + y2^2) + y3^2) + y4^2
+            for j in range(1, y.shape[1]):
+                x = y[b, j]
+                ring[b, col + j] = x
+                r += x * x
+            reward[b, 0] = -r
+        return 0
+
+    return _check_clip, _push_reward
+
+
 class _Exciter:
     """Streaming exciter x0 for B rows: ``next()`` -> (B,) float64 V; ``reset(mask, rng)`` redraws rows."""
 
@@ -268,8 +306,9 @@ class VibrationEnv(EnvBase):
         self._s.ring, self._s.p = ring, RING_SLACK
         self._s.obs = ring[:, 4 * RING_SLACK:]
 
-    def _obs_push(self, y: np.ndarray) -> np.ndarray:
-        """Shift the sensors y(n) (B, 4) in as lag 0; returns the new observation (B, 200), a view."""
+    def _obs_slot(self) -> int:
+        """Move the observation window one sample on (a fresh buffer every RING_SLACK steps, so windows
+        handed out are never written again); returns the ring column of the new lag 0 (4 values to write)."""
         p = self._s.p
         if p == 0:
             ring = np.empty_like(self._s.ring)
@@ -277,11 +316,15 @@ class VibrationEnv(EnvBase):
             self._s.ring = ring
             p = RING_SLACK + 1
         p -= 1
-        ring = self._s.ring
-        ring[:, 4 * p:4 * p + N_SENSORS] = y
         self._s.p = p
-        obs = self._s.obs = ring[:, 4 * p:4 * p + OBS_DIM]
-        return obs
+        self._s.obs = self._s.ring[:, 4 * p:4 * p + OBS_DIM]
+        return 4 * p
+
+    def _obs_push(self, y: np.ndarray) -> np.ndarray:
+        """Shift the sensors y(n) (B, 4) in as lag 0; returns the new observation (B, 200), a view."""
+        col = self._obs_slot()
+        self._s.ring[:, col:col + N_SENSORS] = y
+        return self._s.obs
 
     # -- plant ------------------------------------------------------------------------------
     def _redraw(self, rows: np.ndarray) -> None:
@@ -354,17 +397,17 @@ class VibrationEnv(EnvBase):
         if act.shape != (self._b, N_ACTUATORS):
             raise BadInput(f"action must have shape ({self._b}, {N_ACTUATORS}), got {tuple(act.shape)}")
         a = (act.detach() if act.requires_grad else act).numpy()
-        if not np.isfinite(a).all():
-            bad = int(np.flatnonzero(~np.isfinite(a).all(-1))[0])
-            raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
+        check_clip, push_reward = _kernels()
         drive_t = self._drive_t
+        bad = check_clip(a, drive_t, DRIVE_LIMIT_V)      # the drives' rows 1..4, clipped like the hardware
+        if bad >= 0:
+            raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
         drive_t[0] = self._exc.next()
-        np.clip(a.T, -DRIVE_LIMIT_V, DRIVE_LIMIT_V, out=drive_t[1:])
         y = self._plant_step(drive_t.T)
-        obs = self._obs_push(y)
-        y_t = y.T                       # (4, B); contiguous for the FIR plant's (B, 4) column-major answer
-        reward = np.add.reduce(np.square(y_t), axis=0)
-        reward = np.negative(reward, out=reward).reshape(self._b, 1)
+        col = self._obs_slot()
+        reward = np.empty((self._b, 1), dtype=y.dtype)
+        push_reward(y, self._s.ring, col, reward)       # lag 0 of the observation, and the reward
+        obs = self._s.obs
         steps = self._s.steps + 1
         self._s.steps = steps
         flags = np.zeros((3, self._b, 1), dtype=bool)  # done, terminated (always False), truncated
