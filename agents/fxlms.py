@@ -120,23 +120,28 @@ def _advance(ist, v_buf, r_buf, u_pre):
 
 
 @_jit
-def _store_v_row(b, v, v_buf, pv):
+def _store_v_row(b, v, v_buf, v_lo, pv):
+    """Row b's reference sample into the ring v_buf and its float32 shadow v_lo (what the filtered-reference
+    product reads: the same rounding it used to apply to a copy of the window)."""
     lv = v_buf.shape[2] // 2
     for i in range(v_buf.shape[1]):
-        v_buf[b, i, pv] = v[b, i]
-        v_buf[b, i, pv + lv] = v[b, i]
+        x = v[b, i]
+        v_buf[b, i, pv] = x
+        v_buf[b, i, pv + lv] = x
+        v_lo[b, i, pv] = x
+        v_lo[b, i, pv + lv] = x
 
 
 @_jit
-def _push_v(v, v_buf, r_buf, u_pre, ist):
+def _push_v(v, v_buf, v_lo, r_buf, u_pre, ist):
     """Store the reference sample v(n) (B, n_ref) of every row (the head without adaptation)."""
     _advance(ist, v_buf, r_buf, u_pre)
     for b in range(v.shape[0]):
-        _store_v_row(b, v, v_buf, ist[_POS_V])
+        _store_v_row(b, v, v_buf, v_lo, ist[_POS_V])
 
 
 @_jit
-def _ff_head(e, v, w, v_buf, r_buf, power, diverged, u_pre, ist, par):
+def _ff_head(e, v, w, v_buf, v_lo, r_buf, power, diverged, u_pre, ist, par):
     """Feed-forward head: adapt on e (B, 4), store v(n) (B, n_ref)."""
     adapt = ist[_ADAPTING] != 0 and ist[_STEPS] >= ist[_WARM]
     check = ist[_STEPS] % ist[_CHECK] == 0
@@ -145,13 +150,13 @@ def _ff_head(e, v, w, v_buf, r_buf, power, diverged, u_pre, ist, par):
     for b in range(w.shape[0]):
         if adapt:
             _adapt_row(b, e, w, r_buf, power, diverged, ist, par, pr_old, check)
-        _store_v_row(b, v, v_buf, ist[_POS_V])
+        _store_v_row(b, v, v_buf, v_lo, ist[_POS_V])
     if adapt:
         _anneal(par)
 
 
 @_jit
-def _imc_head(y, su, mix, w, v_buf, r_buf, power, diverged, u_pre, ist, par, d_hat, ref):
+def _imc_head(y, su, mix, w, v_buf, v_lo, r_buf, power, diverged, u_pre, ist, par, d_hat, ref):
     """Feedback (IMC) head: adapt on y (B, 4), d^ = y - su (su (B, 4): the model's actuator contribution),
     store the reference d^ @ mix (4, n_ref)."""
     adapt = ist[_ADAPTING] != 0 and ist[_STEPS] >= ist[_WARM]
@@ -168,7 +173,7 @@ def _imc_head(y, su, mix, w, v_buf, r_buf, power, diverged, u_pre, ist, par, d_h
             for j in range(mix.shape[0]):
                 s += d_hat[b, j] * mix[j, i]
             ref[b, i] = s
-        _store_v_row(b, ref, v_buf, ist[_POS_V])
+        _store_v_row(b, ref, v_buf, v_lo, ist[_POS_V])
     if adapt:
         _anneal(par)
 
@@ -342,13 +347,13 @@ class FxLMSCore:
                     f"frozen filters of {self.w_frozen.shape[0]} rows cannot serve a batch of {b}")
             self.w[:] = self.w_frozen
         self.v_buf = np.zeros((b, self.n_ref, 2 * self._lv))
+        self.v_lo = np.zeros((b, self.n_ref, 2 * self._lv), self.FILTER_DTYPE)   # its float32 shadow
         self.r_buf = np.zeros((b, 2 * self.taps, N_SENSORS, self.n_ref * N_ACTUATORS))
         self.power = np.zeros(b)
         self.u_pre = np.zeros((b, 2 * self._t_coef.shape[0], N_ACTUATORS))   # u' ring of the pre-filter
         self.diverged = np.zeros(b, bool)
         self._u = np.zeros((b, N_ACTUATORS))
         self._r_new = np.empty((b * self.n_ref, N_SENSORS * N_ACTUATORS), self.FILTER_DTYPE)  # newest r(n)
-        self._v_lo = np.empty((b * self.n_ref, self.n_sec), self.FILTER_DTYPE)
         self._no_ring = np.zeros((b, 0, N_ACTUATORS))                       # "no drive ring" for _tail
         self._path_lo = self._path_flat.astype(self.FILTER_DTYPE)          # the shared estimate again
         self._ist[[_POS_V, _POS_R, _STEPS, _ANY_DIV, _POS_P]] = 0
@@ -385,13 +390,11 @@ class FxLMSCore:
         sgemm takes half the time of dgemm (the largest cost of a step). The filters, the drives and the IMC
         model stay float64."""
         pv = int(self._ist[_POS_V])
-        np.copyto(self._v_lo, self.v_buf.reshape(self.batch_size * self.n_ref, -1)[:, pv:pv + self.n_sec])
-        if self._path_lo.ndim == 2:
-            np.matmul(self._v_lo, self._path_lo, out=self._r_new)
+        b = self.batch_size
+        if self._path_lo.ndim == 2:   # the window of the shadow ring, a strided view BLAS reads in place
+            np.matmul(self.v_lo.reshape(b * self.n_ref, -1)[:, pv:pv + self.n_sec], self._path_lo, out=self._r_new)
         else:
-            b = self.batch_size
-            np.matmul(self._v_lo.reshape(b, self.n_ref, self.n_sec), self._path_lo,
-                      out=self._r_new.reshape(b, self.n_ref, -1))
+            np.matmul(self.v_lo[:, :, pv:pv + self.n_sec], self._path_lo, out=self._r_new.reshape(b, self.n_ref, -1))
 
     def _finish(self, u_buf: np.ndarray, pos_u: int, limit_v: float) -> int:
         """The tail kernel: filtered-reference ring, drives into ``self._u``; returns the drive-ring position."""
@@ -402,7 +405,7 @@ class FxLMSCore:
     def push_reference(self, v: np.ndarray) -> np.ndarray:
         """Append the reference sample v(n) (B, n_ref) and its filtered version r(n); returns
         u(n) (B, 4) V, as ``output()`` does."""
-        _push_v(_f64(v), self.v_buf, self.r_buf, self.u_pre, self._ist)
+        _push_v(_f64(v), self.v_buf, self.v_lo, self.r_buf, self.u_pre, self._ist)
         self._filter()
         self._finish(self._no_ring, 0, 0.0)
         return self._u
@@ -414,7 +417,7 @@ class FxLMSCore:
 
     def step(self, e: np.ndarray, v: np.ndarray) -> np.ndarray:
         """``adapt(e)``, ``push_reference(v)``, ``output()`` fused: u(n) (B, 4) V."""
-        _ff_head(_f64(e), _f64(v), self.w, self.v_buf, self.r_buf, self.power, self.diverged, self.u_pre,
+        _ff_head(_f64(e), _f64(v), self.w, self.v_buf, self.v_lo, self.r_buf, self.power, self.diverged, self.u_pre,
                  self._ist, self._par)
         self._filter()
         self._finish(self._no_ring, 0, 0.0)

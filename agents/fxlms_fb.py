@@ -158,7 +158,7 @@ class FeedbackFxLMS(Controller):
         y = _f64(sensors_v)
         c = self.core
         if self._fused:
-            _imc_head(y, self._model_drive_part(), self._mix, c.w, c.v_buf, c.r_buf, c.power, c.diverged, c.u_pre,
+            _imc_head(y, self._model_drive_part(), self._mix, c.w, c.v_buf, c.v_lo, c.r_buf, c.power, c.diverged, c.u_pre,
                       c._ist, c._par, self._d_hat, self._ref)
             c._filter()
             self.pos_u = c._finish(self.u_buf, self.pos_u, DRIVE_LIMIT_V)
