@@ -16,13 +16,6 @@ from numba import get_num_threads, njit, prange, set_num_threads  # noqa: E402,F
 
 _FASTMATH = {"contract"}  # allow fused multiply-add; no reassociation (the sum order is fixed)
 
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    import numba
-
-    numba.config.THREADING_LAYER = "workqueue"
-
-from numba import get_num_threads, njit, prange, set_num_threads  # noqa: E402
-
 
 @njit(parallel=True, fastmath=_FASTMATH, boundscheck=False, cache=True)
 def step_shared(buf, p, wt, drive, out):  # pragma: no cover - compiled
