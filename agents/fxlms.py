@@ -336,6 +336,7 @@ class FxLMSCore:
                         lambda self, on: self._ist.__setitem__(_ADAPTING, int(bool(on))))
     any_diverged = property(lambda self: bool(self._ist[_ANY_DIV]))
     mu_now = property(lambda self: float(self._par[_MU]), doc="the current step size of the schedule")
+    reference_length = property(lambda self: self._lv, doc="samples of reference history the engine keeps")
     max_abs_coef = property(lambda self: float(self._par[_MAX_COEF]),
                             doc="largest |w| seen by the coefficient guard (V/V)")
 

@@ -59,7 +59,10 @@ ID_DEFAULTS = dict(FXLMS_DEFAULTS, id_seconds=1.5, probe_v=0.05, id_ridge=1e-3, 
                    watchdog_seconds=0.5)
 
 
-def _predicted_worsening(d: np.ndarray, resp: np.ndarray, w: np.ndarray, start: int) -> np.ndarray:
+NO_HARM_BAND_HZ = (50.0, 60.0)   # the disturbance band the design checks the spectra in
+
+
+def _predicted_worsening(d: np.ndarray, resp: np.ndarray, w: np.ndarray, start: int, fs_hz: float) -> np.ndarray:
     """Per sensor, the worst ratio controlled / uncontrolled that the model predicts for filters w (taps, 4)
     on its design record: the larger of the RMS ratio and the largest ratio of Hann-windowed spectra over the
     50-60 Hz bins where the uncontrolled spectrum is within 30 dB of its band maximum (amplitudes, not
@@ -71,8 +74,8 @@ def _predicted_worsening(d: np.ndarray, resp: np.ndarray, w: np.ndarray, start: 
         e += lfilter(w[:, a], [1.0], resp[:, a, :], axis=0)[start:]
     win = np.hanning(len(d))[:, None]
     fd, fe = np.abs(np.fft.rfft(d * win, axis=0)), np.abs(np.fft.rfft(e * win, axis=0))
-    f = np.fft.rfftfreq(len(d), 1e-3)
-    band = (f >= 50.0) & (f <= 60.0)
+    f = np.fft.rfftfreq(len(d), 1.0 / fs_hz)
+    band = (f >= NO_HARM_BAND_HZ[0]) & (f <= NO_HARM_BAND_HZ[1])
     fd, fe = fd[band], fe[band]
     sig = fd >= 10 ** (-30 / 20) * fd.max(axis=0, keepdims=True)
     spec = np.where(sig, fe / np.maximum(fd, 1e-300), 0.0).max(axis=0)
@@ -159,7 +162,7 @@ class IdentifiedFxLMS(Controller):
             self.core.w[:] = self._wiener_start(primary, paths)
         # the engine's reference history = the recorded reference, so the first drives are the filters' steady
         # state (from an empty history they would be truncated convolutions: a large start-up transient)
-        for n in range(max(0, self._x0.shape[1] - self.core._lv), self._x0.shape[1]):
+        for n in range(max(0, self._x0.shape[1] - self.core.reference_length), self._x0.shape[1]):
             self.core.push_reference(self._x0[:, n:n + 1])
         self.paths = paths
         self.identified = True
@@ -189,7 +192,7 @@ class IdentifiedFxLMS(Controller):
                 sw = np.sqrt(lam)
                 w[row] = limited_wiener(d[row:row + 1] * sw, resp[row:row + 1] * sw, self._x0[row:row + 1], taps_c,
                                         start, self.options["wiener_ridge"], 0.95 * DRIVE_LIMIT_V)[0]
-                worse = _predicted_worsening(d[row, start:], resp[row], w[row], start)
+                worse = _predicted_worsening(d[row, start:], resp[row], w[row], start, self.fs_hz)
                 if not (worse > self.options["no_harm_ratio"]).any():
                     break
                 lam = np.where(worse > self.options["no_harm_ratio"], lam * 4.0, lam)
