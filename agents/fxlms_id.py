@@ -56,7 +56,7 @@ from agents.linear_models import parse_options, require
 
 ID_DEFAULTS = dict(FXLMS_DEFAULTS, id_seconds=1.5, probe_v=0.05, id_ridge=1e-3, wiener_start=True,
                    wiener_ridge=1e-4, no_harm_iterations=8, no_harm_ratio=0.8, watchdog_ratio=1.5,
-                   watchdog_seconds=0.5)
+                   watchdog_seconds=0.5, id_taps=0)
 
 
 NO_HARM_BAND_HZ = (50.0, 60.0)   # the disturbance band the design checks the spectra in
@@ -107,7 +107,10 @@ class IdentifiedFxLMS(Controller):
 
     Options: ``id_seconds`` (1.5 s), ``probe_v`` (0.05 V RMS per actuator), ``id_ridge`` (1e-3),
     ``wiener_start`` (True), ``wiener_ridge`` (1e-4, relative), ``no_harm_iterations`` (8; 0: off),
-    ``no_harm_ratio`` (0.8), and every option of ``fxlms`` with its defaults (``precondition`` excepted)."""
+    ``no_harm_ratio`` (0.8), ``watchdog_ratio`` (1.5), ``watchdog_seconds`` (0.5 s), ``id_taps`` (0: the
+    design model's length, 50; longer fits plants that ring longer, e.g. the rig emulator: 150 taps with
+    ``id_seconds`` 3 in the sim2real suite), and every option of ``fxlms`` with its defaults
+    (``precondition`` excepted)."""
 
     name = "fxlms-id"
     uses_reference = True
@@ -124,8 +127,14 @@ class IdentifiedFxLMS(Controller):
         require(opts["wiener_ridge"] > 0 and opts["no_harm_iterations"] >= 0 and 0 < opts["no_harm_ratio"] <= 1,
                 f"{self.name}: options wiener_ridge > 0, no_harm_iterations >= 0, 0 < no_harm_ratio <= 1 required")
         core_opts = {k: v for k, v in ctx.options.items() if k in FXLMS_DEFAULTS}
+        taps = int(opts["id_taps"])
+        require(taps >= 0, f"{self.name}: option id_taps must be >= 0 (0: the design model's length), got {taps}")
+        # the secondary-path length: the design model's, or id_taps (the placeholder paths are replaced per row)
+        placeholder = None if taps == 0 else np.zeros((N_SENSORS, N_ACTUATORS, taps))
+        if placeholder is not None:
+            placeholder[:, :, 0] = np.eye(N_SENSORS)
         _, self.core = _core_from_ctx(self.name, dataclasses.replace(ctx, options=core_opts), FXLMS_DEFAULTS,
-                                      None, n_ref=1)
+                                      placeholder, n_ref=1)
         self.options = opts
         self.n_id = max(4 * self.core.n_sec, int(round(opts["id_seconds"] * ctx.fs_hz)))
         self.seed = int(ctx.seed)

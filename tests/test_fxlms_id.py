@@ -57,7 +57,7 @@ def test_batch_row_r_is_the_run_alone_with_seed_r():
 @pytest.mark.parametrize("option, value, needle", [
     ("id_seconds", 0.0, "id_seconds"), ("probe_v", 0.0, "probe_v"), ("probe_v", 3.0, "probe_v"),
     ("id_ridge", -1.0, "id_ridge"), ("precondition", True, "precondition"), ("mu", -1.0, "mu"),
-    ("probe", 0.1, "unknown option 'probe'"),
+    ("probe", 0.1, "unknown option 'probe'"), ("id_taps", -5, "id_taps"), ("watchdog_ratio", 0.5, "watchdog_ratio"),
 ])
 def test_bad_options_are_refused_with_their_name(option, value, needle):
     with pytest.raises(BadInput, match=needle):
@@ -87,3 +87,13 @@ def test_where_its_model_is_wrong_the_watchdog_stops_control_instead_of_amplifyi
     assert res["controller_info"]["stopped_rows"] == 1
     assert min(res["rms"]["reduction_pct"]) > -1.0
     assert min(off["rms"]["reduction_pct"]) < -10.0
+
+
+def test_a_longer_fit_from_a_longer_probe_controls_the_rig_where_the_50_tap_one_is_stopped():
+    """The rig emulator rings longer than 50 ms: 150 taps from 3 s of probing leave 5 % of its sensor
+    signal unexplained (50 taps from 1.5 s: 24 %), and then control works on exp2 too (measured RMS
+    84-92 %)."""
+    res = evaluate("fxlms-id", plant="rig", scenario="exp2", seconds=4, warmup=4,
+                   options={"id_taps": 150, "id_seconds": 3.0}).results[0]
+    assert res["controller_info"]["id_residual_rel"] < 0.1 and res["controller_info"]["stopped_rows"] == 0
+    assert min(res["rms"]["reduction_pct"]) > 70

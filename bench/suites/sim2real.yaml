@@ -25,10 +25,12 @@ define:
   fxlms@ode-corrected: {controller: fxlms, model: ode-corrected}
   fxlms-fb@ode-corrected: {controller: fxlms-fb, model: ode-corrected}
   lqg@ode-corrected: {controller: lqg, model: ode-corrected}
+  # fxlms-id identifies the plant it runs on; the rig rings longer than the 50-tap model: 150 taps from 3 s
+  fxlms-id-150: {controller: fxlms-id, options: {id_taps: 150, id_seconds: 3.0}}
 
 grids:
   # (a) designed/trained on fir: the paper's Experiments #1-#3
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, fxlms-id-150, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
     plants: [rig]
     scenarios: [sim1, exp2, exp3]
     seeds: [0]
