@@ -150,7 +150,7 @@ class IdentifiedFxLMS(Controller):
         self.paths = None                                   # (B, 4, 4, N) once identified
         self.sensor_weights = None                          # (B, 4) error weights of the no-harm design
         self._ref_ms = None                                 # (B, 4) V^2: the sensors' mean squares while identifying
-        self._run_ms = None                                 # (B, 4) V^2: their running mean squares since
+        self._run_ms = None                                 # (B, 4) V^2: their running mean squares in control
         self.stopped = np.zeros(b, bool)                    # rows the watchdog stopped
         self._x0 = np.zeros((b, self.n_id))
         # the probe, drawn up front; batch row r from seed (design seed + r), as evaluate seeds row r's exciter
@@ -240,7 +240,8 @@ class IdentifiedFxLMS(Controller):
         return {"diverged": bool(guard.any()), "diverged_rows": int(guard.sum()),
                 "stopped_rows": int(self.stopped.sum()),
                 "adapting": bool(c.adapting), "max_abs_coef": float(c.max_abs_coef),
-                "identified": bool(self.identified), "id_seconds": float(self.options["id_seconds"]), "probe_v": float(self.options["probe_v"]),
+                "identified": bool(self.identified), "id_seconds": float(self.options["id_seconds"]),
+                "probe_v": float(self.options["probe_v"]),
                 "id_residual_rel": float(np.median(res)) if res.size else None, "options": dict(self.options)}
 
     def frozen_filters(self) -> np.ndarray:
