@@ -36,9 +36,9 @@ def make_agent(cfg: DDPGConfig, init_state: dict | None = None) -> dict:
     from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
     actor = C.make_actor(cfg, init_state)
-    critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
+    critic = C.make_critic(cfg)
     actor_m = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
-    critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
+    critic_m = TensorDictModule(critic, in_keys=C.critic_in_keys(cfg), out_keys=["state_action_value"])
     loss = DDPGLoss(actor_m, critic_m, delay_actor=True, delay_value=True, loss_function=cfg.loss_function)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     updater = SoftUpdate(loss, tau=cfg.tau)

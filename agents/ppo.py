@@ -39,7 +39,9 @@ class PPOConfig(C.CommonConfig):
     minibatch: int = 1024
     """Transitions per gradient step."""
     lr: float = 3e-4
-    """Adam learning rate (actor and critic)."""
+    """Adam learning rate (critic, and the actor unless ``lr_actor``)."""
+    lr_actor: float = 0.0
+    """Adam learning rate of the actor (0: ``lr``); small for fine-tuning a warm-started actor."""
     clip_epsilon: float = 0.2
     """PPO ratio clip."""
     gae_lambda: float = 0.95
@@ -52,7 +54,7 @@ class PPOConfig(C.CommonConfig):
     """Gradient-norm clip."""
 
 
-def make_agent(cfg: PPOConfig) -> dict:
+def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
     from torchrl.data import Bounded
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
@@ -60,25 +62,41 @@ def make_agent(cfg: PPOConfig) -> dict:
     from agents.sac import make_policy
 
     spec = Bounded(low=-2.0, high=2.0, shape=(4,))
-    policy, mean, head = make_policy(cfg, spec, return_log_prob=True)
+    policy, mean, head = make_policy(cfg, spec, return_log_prob=True, init_state=init_state)
     value = TensorDictModule(C.ValueMLP(cfg.hidden, cfg.obs_scale), in_keys=["observation"], out_keys=["state_value"])
     adv = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=value, average_gae=False)
     loss = ClipPPOLoss(policy, value, clip_epsilon=cfg.clip_epsilon, entropy_bonus=False,
                        critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
-    opt = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    # the actor's biases stay 0 unless cfg.actor_bias (as for the other agents: see CommonConfig.actor_bias)
+    last = f"mean.net.{2 * len(cfg.hidden)}."
+    if cfg.actor_trainable not in ("all", "last"):
+        from plants.errors import BadInput
+
+        raise BadInput(f"actor_trainable must be 'all' or 'last', got {cfg.actor_trainable!r}")
+    actor_p, other_p = [], []
+    for n, p in loss.named_parameters():
+        if "mean.net" in n:
+            if (cfg.actor_bias or not n.endswith("bias")) and not (cfg.actor_trainable == "last" and last not in n):
+                actor_p.append(p)
+        else:
+            other_p.append(p)          # the critic and the policy's log-std
+    opt = torch.optim.Adam([{"params": other_p}, {"params": actor_p, "lr": cfg.lr_actor or cfg.lr}], lr=cfg.lr)
     return {"actor": mean, "policy": policy, "value": value, "adv": adv, "loss": loss, "opt": opt}
 
 
 def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     from agents.mlp import save_actor
 
     out = Path(out)
     log = log or (lambda m: print(m, file=sys.stderr))
     C.seed_everything(cfg.seed, cfg.threads)
-    a = make_agent(cfg)
+    init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
+    a = make_agent(cfg, init_state)
     policy, loss, opt = a["policy"], a["loss"], a["opt"]
     modules = {"loss": loss, "opt": opt}
-    steps, updates, wall_before, scale = 0, 0, 0.0, None
+    steps, updates, wall_before, scale = 0, 0, pre_wall_s, None
     curve, evals = C.Curve(), []
     best = {"score": -math.inf, "state": None, "eval": None, "steps": 0}
     time_to_threshold = None
@@ -90,6 +108,7 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
         steps, updates, wall_before, scale = ex["steps"], ex["updates"], ex["wall_s"], ex["reward_scale"]
         curve, best, evals = C.Curve(ex["curve"]), ex["best"], ex["evals"]
         time_to_threshold = ex.get("time_to_threshold")
+        prov_extra = ex.get("provenance", {})
         torch.set_rng_state(ex["torch_rng"])
     if scale is None:
         scale = C.resolve_reward_scale(cfg)
@@ -108,12 +127,13 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     def finish() -> dict:
         C.save_checkpoint(out, AGENT, cfg, modules, {
             "steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
-            "best": best, "evals": evals, "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold})
+            "best": best, "evals": evals, "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold,
+            "provenance": prov_extra})
         shipped = C.make_actor(cfg)
         use_best = cfg.select != "final" and best["state"] is not None
         shipped.load_state_dict(best["state"] if use_best else a["actor"].state_dict())
         prov = C.provenance(AGENT, cfg, wall(), steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
-                            if use_best else "final"), time_to_threshold=time_to_threshold)
+                            if use_best else "final"), time_to_threshold=time_to_threshold, **prov_extra)
         save_actor(C.actor_file_for(out), shipped, AGENT, prov)
         curve.write(out.with_suffix(""))
         return prov
@@ -122,7 +142,9 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
         while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
             # --- collect a rollout with the stochastic policy ---
             rollout = []
-            with torch.no_grad():
+            # RANDOM: TorchRL's ProbabilisticActor acts by its mode unless told to sample; a rollout of
+            # the mode has no exploration, constant log-probabilities and a zero policy gradient
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
                 for _ in range(t_roll):
                     td = policy(col.td.select("observation").clone())
                     tr = col.step(td.get("action"))
@@ -131,7 +153,10 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
                             tr.set(k, td.get(k))
                     rollout.append(tr.exclude("step_count", ("next", "step_count")))
             data = torch.stack(rollout, dim=1)  # (B, T): time last, as GAE expects
-            data.set(("next", "reward"), data.get(("next", "reward")) * scale)
+            r_v2 = data.get(("next", "reward"))
+            if cfg.effort_weight:
+                r_v2 = r_v2 - cfg.effort_weight * data.get("action").pow(2).sum(-1, keepdim=True)
+            data.set(("next", "reward"), r_v2 * scale)
             steps += b * t_roll
             # --- the algorithm: GAE advantages, then clipped-ratio epochs over minibatches ---
             with torch.no_grad():

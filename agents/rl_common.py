@@ -94,41 +94,6 @@ class CommonConfig:
     cell of the worst member)."""
     select_members: int = 8
     """Robust selection: members of ``select_plant`` per periodic evaluation."""
-
-
-@dataclass
-class OffPolicyConfig(CommonConfig):
-    """Settings of the replay-based agents (ddpg, td3, sac)."""
-
-    buffer_size: int = 1_000_000
-    """FIFO replay capacity (transitions)."""
-    batch_size: int = 64
-    """Transitions per gradient step."""
-    learning_starts: int = 10_000
-    """Plant-steps collected before the first update."""
-    updates_per_step: int = 1
-    """Gradient steps per batched env step (num_envs transitions)."""
-    tau: float = 0.005
-    """Target-network soft-update rate (SoftUpdate)."""
-    critic_warmup_updates: int = 1500
-    """Critic-only gradient steps before the actor starts to move (a random critic's action gradient
-    drives the feedback gain up and the loop unstable through the model's large out-of-band gain)."""
-    loss_function: str = "smooth_l1"
-    """Critic regression loss (smooth_l1 keeps the rare unstable transitions from dominating)."""
-    lr_actor: float = 1e-5
-    """Actor learning rate (Adam)."""
-    lr_critic: float = 5e-4
-    """Critic learning rate (Adam)."""
-    explore_sigma_init_v: float = 0.1
-    """RMS (V) of the band-limited exploration noise at the start."""
-    explore_sigma_end_v: float = 0.05
-    """RMS (V) of the exploration noise after the annealing."""
-    explore_anneal_steps: int = 600_000
-    """Plant-steps over which the noise RMS is annealed linearly."""
-    explore_band_hz: tuple = (50.0, 60.0)
-    """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
-    explore_white_v: float = 0.002
-    """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
     actor_trainable: str = "all"
     """Which actor weights the RL optimizer moves: "all", or "last" (the output layer only: a small,
     linear change of the actor's gain, for fine-tuning a warm-started actor without detuning it)."""
@@ -163,6 +128,55 @@ class OffPolicyConfig(CommonConfig):
     """lsq-embed: first-layer scale (pre-activation = scale x obs_scale x obs; keeps tanh near-linear)."""
     bc_lr: float = 1e-3
     """Behaviour cloning: Adam learning rate."""
+    effort_weight: float = 0.0
+    """rho in the training reward -(||y||^2 + rho ||u||^2) (V^2 per V^2; 0 = the paper's reward). The
+    classical designs (lqr, lqg) use 0.1. Applied to the drives actually applied (exploration included);
+    the env's own reward and every evaluation stay the paper's."""
+
+
+@dataclass
+class OffPolicyConfig(CommonConfig):
+    """Settings of the replay-based agents (ddpg, td3, sac)."""
+
+    buffer_size: int = 1_000_000
+    """FIFO replay capacity (transitions)."""
+    batch_size: int = 64
+    """Transitions per gradient step."""
+    learning_starts: int = 10_000
+    """Plant-steps collected before the first update."""
+    updates_per_step: int = 1
+    """Gradient steps per batched env step (num_envs transitions)."""
+    tau: float = 0.005
+    """Target-network soft-update rate (SoftUpdate)."""
+    critic_bilinear: bool = False
+    """Add a bilinear head a^T W obs to the critic's MLP (W starts at zero)."""
+    critic_past_actions: bool = False
+    """Asymmetric actor-critic: the critic(s) also see the last 50 applied drives (200 values, newest
+    first), which with the sensor history make the FIR plant's state observable; the actor keeps the
+    paper's observation, so the shipped policy is unchanged in form."""
+    n_step: int = 1
+    """n-step returns (TorchRL's MultiStepTransform on the replay buffer; 1 = TD(0), the paper's DDPG).
+    An actuator's effect on the sensors lasts the 50 taps of the FIR paths (88 % of the secondary paths'
+    energy is at lags >= 10), which one-step bootstrapping must carry back through the target network."""
+    critic_warmup_updates: int = 1500
+    """Critic-only gradient steps before the actor starts to move (a random critic's action gradient
+    drives the feedback gain up and the loop unstable through the model's large out-of-band gain)."""
+    loss_function: str = "smooth_l1"
+    """Critic regression loss (smooth_l1 keeps the rare unstable transitions from dominating)."""
+    lr_actor: float = 1e-5
+    """Actor learning rate (Adam)."""
+    lr_critic: float = 5e-4
+    """Critic learning rate (Adam)."""
+    explore_sigma_init_v: float = 0.1
+    """RMS (V) of the band-limited exploration noise at the start."""
+    explore_sigma_end_v: float = 0.05
+    """RMS (V) of the exploration noise after the annealing."""
+    explore_anneal_steps: int = 600_000
+    """Plant-steps over which the noise RMS is annealed linearly."""
+    explore_band_hz: tuple = (50.0, 60.0)
+    """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
+    explore_white_v: float = 0.002
+    """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -257,12 +271,18 @@ def actor_trainables(params, cfg: CommonConfig) -> list:
 
 
 class CriticMLP(nn.Module):
-    """Q(obs (..., 200) V, action (..., 4) V) -> (..., 1): tanh MLP on [obs*obs_scale, action/2]."""
+    """Q(obs (..., 200) V, action (..., 4) V[, past drives (..., 200) V]) -> (..., 1): tanh MLP on
+    [obs*obs_scale, action/2, past drives/2]; ``past_actions`` adds the third input (asymmetric critic)."""
 
-    def __init__(self, hidden=(200, 200, 200), obs_scale: float = 10.0, action_scale_v: float = 2.0):
+    def __init__(self, hidden=(200, 200, 200), obs_scale: float = 10.0, action_scale_v: float = 2.0,
+                 past_actions: bool = False, bilinear: bool = False):
         super().__init__()
+        # optional bilinear head a^T W obs: the part of Q through which a linear plant's action gradient runs
+        self.bilinear = nn.Bilinear(N_ACT, OBS_DIM, 1, bias=False) if bilinear else None
+        if bilinear:
+            nn.init.zeros_(self.bilinear.weight)
         layers: list[nn.Module] = []
-        last = OBS_DIM + N_ACT
+        last = OBS_DIM + N_ACT + (HISTORY * N_ACT if past_actions else 0)
         for w in hidden:
             layers += [nn.Linear(last, w), nn.Tanh()]
             last = w
@@ -270,8 +290,22 @@ class CriticMLP(nn.Module):
         self.net = nn.Sequential(*layers)
         self.obs_scale, self.action_scale_v = float(obs_scale), float(action_scale_v)
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([observation * self.obs_scale, action / self.action_scale_v], -1))
+    def forward(self, observation: torch.Tensor, action: torch.Tensor, *past: torch.Tensor) -> torch.Tensor:
+        obs, act = observation * self.obs_scale, action / self.action_scale_v
+        q = self.net(torch.cat([obs, act] + [p / self.action_scale_v for p in past], -1))
+        if self.bilinear is not None:
+            q = q + self.bilinear(act, obs)
+        return q
+
+
+def critic_in_keys(cfg) -> list:
+    """The critic's input keys (``past_actions`` with the asymmetric critic)."""
+    return ["observation", "action"] + (["past_actions"] if getattr(cfg, "critic_past_actions", False) else [])
+
+
+def make_critic(cfg) -> CriticMLP:
+    return CriticMLP(cfg.hidden, cfg.obs_scale, past_actions=bool(getattr(cfg, "critic_past_actions", False)),
+                     bilinear=bool(getattr(cfg, "critic_bilinear", False)))
 
 
 class ValueMLP(nn.Module):
@@ -292,14 +326,22 @@ class ValueMLP(nn.Module):
         return self.net(observation * self.obs_scale)
 
 
-def make_replay_buffer(size: int, batch_size: int):
-    """FIFO storage (oldest transitions overwritten), uniform sampling: the paper's FIFO replay."""
+def make_replay_buffer(size: int, batch_size: int, n_step: int = 1, gamma: float = 0.95):
+    """FIFO storage (oldest transitions overwritten), uniform sampling: the paper's FIFO replay.
+    ``n_step`` > 1: TorchRL's ``MultiStepTransform`` turns the stored (rows, time) chunks into n-step
+    transitions (discounted reward sum, the observation n steps on, ``steps_to_next_obs`` for the TD(0)
+    estimator's gamma ** n); the buffer is then extended with (B, T) chunks."""
     import logging
 
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout (breaks --json)
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(size)), batch_size=int(batch_size))
+    if n_step <= 1:
+        return TensorDictReplayBuffer(storage=LazyTensorStorage(int(size)), batch_size=int(batch_size))
+    from torchrl.envs.transforms import MultiStepTransform
+
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(size), ndim=2), batch_size=int(batch_size),
+                                  transform=MultiStepTransform(n_steps=int(n_step), gamma=float(gamma)))
 
 
 class BandNoise:
@@ -413,6 +455,78 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
             "worst_member_psd_pct": float(psd_red.min()), "worst_member_rms_pct": float(rms_red.min()),
             "stable": stable}
 
+
+
+# -- critic diagnostics: the exact action gradient of an FIR plant --------------------------------
+def exact_action_gradient(weights: np.ndarray, sensors_v: np.ndarray, gamma: float) -> np.ndarray:
+    """The open-loop action gradient of the discounted return on an FIR plant (the oracle a critic's
+    dQ/da is checked against). With the actor at zero, a drive change da at step n moves sensor o at
+    step n + k by ``weights[o, 1 + a, k] da_a``, so for the reward -||y||^2 (V^2)
+
+        dQ/da_n = -2 sum_k gamma^k G_k^T y(n + k),   k = 0 .. N-1  (exact; the FIR's effect ends at N).
+
+    ``weights`` (4, 5, N) V/V (input 0 = exciter), ``sensors_v`` (T, B, 4) the sensors y(n) after the
+    drive of step n. Returns (T - N + 1, B, 4) V^2/V, for steps 0 .. T - N."""
+    g = np.asarray(weights, dtype=np.float64)[:, 1:, :]
+    n_taps = g.shape[-1]
+    t = sensors_v.shape[0] - n_taps + 1
+    if t <= 0:
+        raise BadInput(f"exact_action_gradient: {sensors_v.shape[0]} samples, need more than {n_taps}")
+    out = np.zeros((t, sensors_v.shape[1], N_ACT))
+    for k in range(n_taps):
+        out += (gamma ** k) * np.einsum("oa,nbo->nba", g[:, :, k], sensors_v[k:k + t])
+    return -2.0 * out
+
+
+def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0.95, reward_scale: float = 1.0,
+                          explore_v: float = 0.1, steps: int = 3000, batch: int = 64, seed: int = 777,
+                          past_actions: bool = False) -> dict:
+    """How well ``critic(obs, action[, past drives]) -> Q`` knows the action gradient on an FIR plant.
+
+    Runs ``batch`` rows of ``plant`` (``fir`` or ``perturbed:TIER:SEED``) under the training exciter for
+    ``steps`` samples with white drives of ``explore_v`` V RMS and no controller (what a critic sees
+    before the actor moves), and compares the critic's dQ/da at the visited (obs, action) with
+    ``exact_action_gradient`` (times ``reward_scale``). Returns {"cos_per_sample": cosine over all
+    samples, "cos_linear_actor": cosine of the two gradients projected on the observation
+    (mean of g obs^T, (4, 200): the direction in which they move a linear actor's gain), per actuator
+    "cos_linear_actor_per_actuator", and "magnitude_ratio" (critic / exact, RMS)}. 1 is perfect, 0 is
+    no information, < 0 points uphill."""
+    from plants.envs import make_env
+    from plants.registry import make_plant
+
+    weights = make_plant(plant).weights
+    env = make_env(plant, batch_size=batch, scenario="noise", seed=seed, max_steps=10**9)
+    rng = torch.Generator().manual_seed(seed)
+    td = env.reset()
+    past = torch.zeros(batch, HISTORY * N_ACT)
+    obs, act, ys, pasts = [], [], [], []
+    for _ in range(steps):
+        u = explore_v * torch.randn(batch, N_ACT, generator=rng)
+        td.set("action", u)
+        out, td = env.step_and_maybe_reset(td)
+        obs.append(out.get("observation"))
+        act.append(u)
+        ys.append(out.get(("next", "observation"))[:, :N_ACT])
+        pasts.append(past)
+        past = torch.cat([u, past[:, :-N_ACT]], 1)
+    exact = reward_scale * exact_action_gradient(weights, torch.stack(ys).double().numpy(), gamma)
+    t = exact.shape[0]
+    o = torch.stack(obs)[:t].reshape(-1, OBS_DIM)
+    a = torch.stack(act)[:t].reshape(-1, N_ACT).requires_grad_(True)
+    extra = [torch.stack(pasts)[:t].reshape(-1, HISTORY * N_ACT)] if past_actions else []
+    grad, = torch.autograd.grad(critic(o, a, *extra).sum(), a)
+    grad = grad.double().numpy().reshape(t, batch, N_ACT)
+
+    def cos(x, y):
+        return float((x * y).sum() / max(np.sqrt((x * x).sum() * (y * y).sum()), 1e-300))
+
+    s = o.double().numpy().reshape(t, batch, OBS_DIM)
+    m_exact = np.einsum("nba,nbs->as", exact, s)
+    m_critic = np.einsum("nba,nbs->as", grad, s)
+    return {"cos_per_sample": cos(grad, exact), "cos_linear_actor": cos(m_critic, m_exact),
+            "cos_linear_actor_per_actuator": [cos(m_critic[i], m_exact[i]) for i in range(N_ACT)],
+            "magnitude_ratio": float(np.sqrt((grad ** 2).mean() / max((exact ** 2).mean(), 1e-300))),
+            "plant": plant, "gamma": gamma, "explore_v": explore_v, "samples": int(t * batch)}
 
 
 # -- behaviour cloning warm start (the "bc_teacher" variant) ----------------------------------------
@@ -673,18 +787,29 @@ class Collect:
     td: Any = None
     ep_return: torch.Tensor | None = None
     finished: list = field(default_factory=list)   # unscaled returns of finished episodes
+    past_actions: bool = False                     # also record the last 50 applied drives
+    past: torch.Tensor | None = None
 
     def start(self) -> None:
         self.td = self.env.reset()
-        self.ep_return = torch.zeros(self.env.batch_size[0])
+        b = self.env.batch_size[0]
+        self.ep_return = torch.zeros(b)
+        self.past = torch.zeros(b, HISTORY * N_ACT)
 
     def step(self, action: torch.Tensor):
-        """Apply ``action`` (B, 4) V; returns the transition TensorDict (B,) with its ``next`` entry."""
+        """Apply ``action`` (B, 4) V; returns the transition TensorDict (B,) with its ``next`` entry
+        (and ``past_actions`` / ("next", "past_actions"), newest first, when recorded)."""
         self.td.set("action", action)
         out, self.td = self.env.step_and_maybe_reset(self.td)
         r = out.get(("next", "reward")).squeeze(-1)
         self.ep_return += r
         done = out.get(("next", "done")).squeeze(-1)
+        if self.past_actions:
+            nxt = torch.cat([action, self.past[:, :-N_ACT]], 1)
+            out.set("past_actions", self.past)
+            out.set(("next", "past_actions"), nxt)
+            self.past = nxt.clone()
+            self.past[done] = 0.0   # a new episode starts without control
         if bool(done.any()):
             self.finished.extend(self.ep_return[done].tolist())
             self.ep_return[done] = 0
@@ -751,9 +876,11 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     env = make_train_env(cfg)
     if resume:
         env.set_seed(cfg.seed + steps)
-    col = Collect(env)
+    col = Collect(env, past_actions=bool(getattr(cfg, "critic_past_actions", False)))
     col.start()
-    rb = make_replay_buffer(cfg.buffer_size, cfg.batch_size)
+    n_step = int(getattr(cfg, "n_step", 1))
+    rb = make_replay_buffer(cfg.buffer_size, cfg.batch_size, n_step, cfg.gamma)
+    pending: list = []   # n-step: transitions waiting to be stored as one (B, T) chunk
     b = cfg.num_envs
     bar = Progress(cfg.total_steps, steps, disable=not progress, desc=agent)
     t0 = time.perf_counter()
@@ -802,13 +929,23 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
             with torch.no_grad():
                 action = parts["behaviour"](col.td.get("observation"))
             tr = col.step(action)
-            batch_td = tr.select("observation", "action", ("next", "observation"), ("next", "reward"),
-                                 ("next", "done"), ("next", "terminated")).clone()
-            batch_td.set(("next", "reward"), batch_td.get(("next", "reward")) * scale)
-            rb.extend(batch_td)
+            keys = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+                    ("next", "terminated")] + (["past_actions", ("next", "past_actions")] if col.past_actions else [])
+            batch_td = tr.select(*keys).clone()
+            r_v2 = batch_td.get(("next", "reward"))
+            if cfg.effort_weight:
+                r_v2 = r_v2 - cfg.effort_weight * action.pow(2).sum(-1, keepdim=True)
+            batch_td.set(("next", "reward"), r_v2 * scale)
+            if n_step <= 1:
+                rb.extend(batch_td)
+            else:
+                pending.append(batch_td)
+                if len(pending) >= n_step:
+                    rb.extend(torch.stack(pending, dim=1))
+                    pending.clear()
             steps += b
             recent.append(float(batch_td.get(("next", "reward")).mean()))
-            if steps >= cfg.learning_starts:
+            if steps >= cfg.learning_starts and len(rb) > 0:
                 for _ in range(cfg.updates_per_step):
                     losses = update(rb.sample())
                     updates += 1

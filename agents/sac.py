@@ -78,8 +78,8 @@ def make_agent(cfg: SACConfig, init_state: dict | None = None) -> dict:
 
     spec = Bounded(low=-2.0, high=2.0, shape=(4,))
     policy, mean, head = make_policy(cfg, spec, init_state=init_state)
-    critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
-    critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
+    critic = C.make_critic(cfg)
+    critic_m = TensorDictModule(critic, in_keys=C.critic_in_keys(cfg), out_keys=["state_action_value"])
     loss = SACLoss(policy, critic_m, num_qvalue_nets=2, loss_function=cfg.loss_function, alpha_init=cfg.alpha_init,
                    action_spec=spec, target_entropy=cfg.target_entropy)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)

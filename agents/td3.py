@@ -37,14 +37,30 @@ class TD3Config(C.OffPolicyConfig):
     """Gradient-norm clip of actor and critics."""
 
 
+class _ObsOnly(torch.nn.Module):
+    """The actor, called with (observation, past drives), acting on the observation alone."""
+
+    def __init__(self, actor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, observation, past_actions):
+        return self.actor(observation)
+
+
 def make_agent(cfg: TD3Config, init_state: dict | None = None) -> dict:
     from torchrl.data import Bounded
     from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 
     actor = C.make_actor(cfg, init_state)
-    critic = C.CriticMLP(cfg.hidden, cfg.obs_scale)
-    actor_m = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
-    critic_m = TensorDictModule(critic, in_keys=["observation", "action"], out_keys=["state_action_value"])
+    critic = C.make_critic(cfg)
+    if cfg.critic_past_actions:
+        # TD3Loss builds the critic's input from the actor's in_keys and outputs: let the actor module
+        # carry the past drives through (it ignores them)
+        actor_m = TensorDictModule(_ObsOnly(actor), in_keys=["observation", "past_actions"], out_keys=["action"])
+    else:
+        actor_m = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
+    critic_m = TensorDictModule(critic, in_keys=C.critic_in_keys(cfg), out_keys=["state_action_value"])
     spec = Bounded(low=-2.0, high=2.0, shape=(4,))
     loss = TD3Loss(actor_m, critic_m, action_spec=spec, num_qvalue_nets=2, policy_noise=cfg.policy_noise_v,
                    noise_clip=cfg.noise_clip_v, loss_function=cfg.loss_function, delay_actor=True, delay_qvalue=True)

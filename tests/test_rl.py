@@ -38,8 +38,9 @@ def test_each_agent_trains_end_to_end_and_its_loss_moves(agent, tmp_path):
     assert res["plant_steps"] >= 800 and res["updates"] > 0
     actor, _ = load_actor(C.actor_file_for(out))
     torch.manual_seed(0)
-    if agent != "ppo":  # PPO's actor gradient is ~1e-10 here: an open issue, see agents/policies/README.md
-        assert actor_hash(actor) != actor_hash(C.make_actor(cfg))  # the actor moved off its initialisation
+    assert actor_hash(actor) != actor_hash(C.make_actor(cfg))  # the actor moved off its initialisation
+    biases = [p for n, p in actor.named_parameters() if n.endswith("bias")]
+    assert all(torch.all(b == 0) for b in biases)   # actor_bias False: biases stay 0 (no DC offset)
     rows = C.Curve(C.load_checkpoint(out, agent)["extra"]["curve"]).rows
     crit = [r["loss_critic"] for r in rows if r["loss_critic"] != ""]
     assert len(crit) >= 2 and len(set(np.round(crit, 9))) > 1

@@ -1,0 +1,115 @@
+"""The critic's action gradient against the FIR plant's exact one, and the training options that
+change what the critic learns (n-step returns, the bilinear head, past drives, the effort penalty)."""
+import numpy as np
+import pytest
+import torch
+
+from agents import rl_common as C
+from plants.fir import load_fir_plant
+
+torch.set_num_threads(1)
+
+
+def _discounted_cost(weights, drives, gamma, n0):
+    """sum_{n >= n0} gamma^(n - n0) ||y(n)||^2 of the FIR plant driven by ``drives`` (T, 5)."""
+    from scipy.signal import lfilter
+
+    y = np.stack([sum(lfilter(weights[o, i], [1.0], drives[:, i]) for i in range(5)) for o in range(4)], 1)
+    disc = gamma ** np.arange(len(drives) - n0)
+    return float((disc * (y[n0:] ** 2).sum(1)).sum()), y
+
+
+def test_the_exact_action_gradient_is_the_finite_difference_of_the_discounted_return():
+    w = load_fir_plant().weights.astype(np.float64)
+    rng = np.random.default_rng(0)
+    t, n0, gamma, du = 400, 200, 0.95, 1e-5
+    drives = 0.1 * rng.standard_normal((t, 5))
+    cost0, y = _discounted_cost(w, drives, gamma, n0)
+    grad = C.exact_action_gradient(w, y[:, None, :], gamma)[n0, 0]      # (4,) dQ/da, Q = -cost
+    for a in range(4):
+        d = drives.copy()
+        d[n0, 1 + a] += du
+        fd = -(_discounted_cost(w, d, gamma, n0)[0] - cost0) / du
+        assert grad[a] == pytest.approx(fd, rel=1e-4, abs=1e-9)
+
+
+def test_the_gradient_check_scores_a_critic_built_from_the_exact_gradient_near_one_and_its_negative_near_minus_one():
+    # a bilinear critic Q = a^T M obs whose M is the least-squares map from obs to the exact gradient
+    w = load_fir_plant().weights
+    from plants.envs import make_env
+
+    env = make_env("fir", batch_size=16, scenario="noise", seed=777, max_steps=10**9)
+    td = env.reset()
+    obs, ys = [], []
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(1500):
+        td.set("action", 0.1 * torch.randn(16, 4, generator=gen))
+        out, td = env.step_and_maybe_reset(td)
+        obs.append(out.get("observation"))
+        ys.append(out.get(("next", "observation"))[:, :4])
+    g = C.exact_action_gradient(w, torch.stack(ys).double().numpy(), 0.95)
+    s = torch.stack(obs)[:g.shape[0]].double().numpy()
+    m, *_ = np.linalg.lstsq(s.reshape(-1, 200), g.reshape(-1, 4), rcond=None)
+    m_t = torch.from_numpy(m).float()
+
+    def critic(o, a):
+        return (a * (o @ m_t)).sum(-1, keepdim=True)
+
+    good = C.critic_gradient_check(critic, steps=1500, batch=16, seed=778)
+    bad = C.critic_gradient_check(lambda o, a: -critic(o, a), steps=1500, batch=16, seed=778)
+    assert good["cos_linear_actor"] > 0.95 and bad["cos_linear_actor"] < -0.95
+    assert good["cos_linear_actor"] == pytest.approx(-bad["cos_linear_actor"])
+    assert 0.5 < good["magnitude_ratio"] < 2.0
+    flat = C.critic_gradient_check(lambda o, a: o.sum(-1, keepdim=True) + 0 * a.sum(-1, keepdim=True),
+                                   steps=200, batch=4)
+    assert flat["cos_linear_actor"] == 0.0 and flat["magnitude_ratio"] == 0.0
+
+
+def test_n_step_transitions_carry_the_discounted_reward_sum_and_the_observation_n_steps_on():
+    from tensordict import TensorDict
+
+    rb = C.make_replay_buffer(1000, 8, n_step=3, gamma=0.5)
+    b, t = 2, 10
+    k = torch.arange(t).float().expand(b, t)
+    td = TensorDict({"observation": k[..., None].clone(), "action": torch.zeros(b, t, 4),
+                     ("next", "observation"): (k + 1)[..., None], ("next", "reward"): torch.ones(b, t, 1),
+                     ("next", "done"): torch.zeros(b, t, 1, dtype=torch.bool),
+                     ("next", "terminated"): torch.zeros(b, t, 1, dtype=torch.bool)}, [b, t])
+    rb.extend(td)
+    s = rb[:]
+    assert s.shape[-1] == t - 3   # the last 3 steps wait for their future
+    assert torch.all(s.get(("next", "observation")) == s.get("observation") + 3)
+    assert torch.allclose(s.get(("next", "reward")), torch.full_like(s.get(("next", "reward")), 1 + 0.5 + 0.25))
+    assert torch.all(s.get("steps_to_next_obs") == 3)
+
+
+@pytest.mark.parametrize("opts", [dict(n_step=5, critic_bilinear=True, critic_past_actions=True, effort_weight=0.1)])
+def test_ddpg_trains_with_n_step_returns_a_bilinear_critic_past_drives_and_an_effort_penalty(opts, tmp_path):
+    from agents import ddpg
+    from agents.mlp import actor_hash, load_actor
+
+    cfg = ddpg.DDPGConfig(num_envs=8, total_steps=800, eval_every_steps=0, curve_every_steps=80, threads=1,
+                          reward_scale=20.0, checkpoint_every_s=1e9, learning_starts=160, batch_size=32,
+                          buffer_size=5000, critic_warmup_updates=10, select="final", **opts)
+    res = ddpg.train(cfg, tmp_path / "d.ckpt", progress=False)
+    assert res["updates"] > 0
+    actor, _ = load_actor(C.actor_file_for(tmp_path / "d.ckpt"))
+    assert actor_hash(actor) != actor_hash(C.make_actor(cfg))
+    critic = C.make_critic(cfg)
+    assert critic.net[0].in_features == 200 + 4 + 200 and critic.bilinear is not None
+    assert torch.all(critic.bilinear.weight == 0)   # the head starts silent
+
+
+def test_past_drives_are_recorded_newest_first_and_cleared_at_a_reset():
+    from plants.envs import make_env
+
+    col = C.Collect(make_env("fir", batch_size=2, scenario="noise", seed=0, max_steps=3), past_actions=True)
+    col.start()
+    a1, a2, a3 = (torch.full((2, 4), v) for v in (1.0, 2.0, 3.0))
+    t1 = col.step(a1)
+    assert torch.all(t1.get("past_actions") == 0) and torch.all(t1.get(("next", "past_actions"))[:, :4] == 1)
+    t2 = col.step(a2)
+    assert torch.all(t2.get(("next", "past_actions"))[:, :8] == torch.tensor([2.0] * 4 + [1.0] * 4))
+    t3 = col.step(a3)                      # the episode ends (max_steps 3): the next one starts without control
+    assert bool(t3.get(("next", "done")).all())
+    assert torch.all(col.past == 0)
