@@ -364,6 +364,8 @@ def train_job(job: dict) -> dict:
         with atomic_path(out) as tmp:
             cmd = [sys.executable, "-m", "bench.cli", "train", t["agent"], "--plant", t["plant"],
                    "--steps", str(t["steps"]), "--seed", str(job["seed"]), "--out", str(tmp)]
+            for key, val in sorted(t.get("set", {}).items()):
+                cmd += ["--set", f"{key}={val if isinstance(val, str) else json.dumps(val)}"]
             proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
             if proc.returncode != 0:
                 tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]

@@ -56,6 +56,7 @@ each raises ``BadInput`` naming the file and line.
 from __future__ import annotations
 
 import importlib.util
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,7 @@ TOP_KEYS = ("name", "description", "require_all", "evaluation", "define", "grids
 GRID_KEYS = ("controllers", "plants", "scenarios", "seeds", "evaluation", "sim_vs_experiment")
 EVAL_KEYS = ("seconds", "warmup", "model")
 DEFINE_KEYS = ("controller", "model", "options", "train")
-TRAIN_KEYS = ("agent", "plant", "steps", "seeds")
+TRAIN_KEYS = ("agent", "plant", "steps", "seeds", "set")
 PERTURBED_KEYS = ("perturbed", "members", "first", "batch")
 SEED_KEYS = ("first", "count")
 LEADERBOARD_KEYS = ("page", "results", "figures", "title", "psd", "study")
@@ -170,9 +171,20 @@ class TrainSpec:
     agent: str
     plant: str
     steps: int
+    settings_json: str = ""
+    """Config overrides (``avcbench train --set KEY=VALUE``) as a JSON object with sorted keys; "" = none."""
+
+    @property
+    def settings(self) -> dict:
+        import json
+
+        return json.loads(self.settings_json) if self.settings_json else {}
 
     def as_dict(self) -> dict:
-        return {"agent": self.agent, "plant": self.plant, "steps": self.steps}
+        d = {"agent": self.agent, "plant": self.plant, "steps": self.steps}
+        if self.settings_json:       # absent when empty, so that earlier training caches keep their keys
+            d["set"] = self.settings
+        return d
 
 
 @dataclass(frozen=True)
@@ -511,7 +523,17 @@ class _Parser:
                     raise self.err(t.key_lines["steps"], f"define.{label}.train.steps is the training budget: "
                                    f"an integer > 0, got {steps!r}")
                 tseeds = self.seeds(t["seeds"], t.key_lines["seeds"], f"define.{label}.train.seeds")
-                out[label] = (ControllerSpec(label, None, model, opts, TrainSpec(agent, plant, steps), tuple(tseeds)), tl)
+                settings = t["set"] if "set" in t else {}
+                if not isinstance(settings, dict):
+                    raise self.err(t.key_lines["set"], f"define.{label}.train.set must be a mapping of config fields")
+                known = _train_fields(agent)
+                bad = sorted(set(map(str, settings)) - known)
+                if bad:
+                    raise self.err(t.key_lines["set"], f"define.{label}.train.set: unknown {agent} setting(s) "
+                                   f"{', '.join(bad)}")
+                sets = json.dumps(_jsonable(settings), sort_keys=True) if settings else ""
+                out[label] = (ControllerSpec(label, None, model, opts, TrainSpec(agent, plant, steps, sets),
+                                             tuple(tseeds)), tl)
         return out
 
     def controllers(self, value, line: int, defined: dict) -> list:
@@ -529,6 +551,25 @@ class _Parser:
                 raise self.err(il, str(exc)) from None
             out.append((ControllerSpec(name, name), il))
         return out
+
+
+def _train_fields(agent: str) -> set:
+    """The config fields ``avcbench train AGENT --set`` accepts."""
+    import dataclasses
+
+    from bench.commands.train import AGENTS
+
+    mod, cls = AGENTS[agent]
+    return {f.name for f in dataclasses.fields(getattr(importlib.import_module(mod), cls))}
+
+
+def _jsonable(v):
+    """LDict/LList (the line-tracking YAML nodes) -> plain dicts and lists."""
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_jsonable(x) for x in v]
+    return v
 
 
 def _plain(v):

@@ -53,7 +53,7 @@ def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_
     assert len(s.cells) == len(set(s.cells))
 
 
-@pytest.mark.parametrize("name", ["full", "robustness", "sim2real"])
+@pytest.mark.parametrize("name", ["full", "robustness", "sim2real", "sim2real-rl", "dr"])
 def test_the_other_shipped_suites_parse(name):
     s = load_suite(name)
     assert s.cells and s.name == name
@@ -132,6 +132,56 @@ def test_an_empty_list_is_refused_as_an_empty_grid(tmp_path, key, line):
 def test_a_suite_without_any_grid_is_refused(tmp_path):
     p = write(tmp_path, "evaluation: {seconds: 1}\n")
     refused(p, 1, "no grid")
+
+
+def test_dr_suite_trains_both_arms_with_one_recipe_and_budget_differing_only_in_the_training_plant():
+    s = load_suite("dr")
+    trained = {c.label: c for c in s.controllers if c.train}
+    assert set(trained) == {"ddpg@fir", "ddpg@easy", "td3@fir", "td3@easy"}
+    for agent in ("ddpg", "td3"):
+        nominal, robust = trained[f"{agent}@fir"].train, trained[f"{agent}@easy"].train
+        assert (nominal.plant, robust.plant) == ("fir", "perturbed:easy")
+        assert nominal.steps == robust.steps and nominal.settings == robust.settings
+        assert nominal.settings["select"] == "final"     # no checkpoint selection on evaluation runs
+        assert trained[f"{agent}@fir"].train_seeds == (0, 1, 2)
+
+
+def test_training_settings_reach_the_train_command_and_key_the_cache(tmp_path, monkeypatch):
+    from bench import runner
+
+    p = write(tmp_path, """
+        define:
+          plain: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0]}}
+          tuned: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0], set: {gamma: 0.9, bc_teacher_options: {effort_weight: 0.3}}}}
+        grids:
+          - {controllers: [plain, tuned], plants: [fir], scenarios: [sim1]}
+        """)
+    s = load_suite(p)
+    plain, tuned = (c.train for c in s.controllers)
+    assert "set" not in plain.as_dict()                 # earlier caches keep their keys
+    assert tuned.as_dict()["set"] == {"bc_teacher_options": {"effort_weight": 0.3}, "gamma": 0.9}
+    seen = {}
+
+    def fake_run(cmd, **kw):
+        seen["cmd"] = cmd
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(runner.subprocess, "run", fake_run)
+    res = runner.train_job({"train": tuned.as_dict(), "seed": 0, "out": str(tmp_path / "t.pt")})
+    assert not res["ok"] and "stop here" in res["error"]
+    cmd = seen["cmd"]
+    assert cmd[cmd.index("--set") + 1] == 'bc_teacher_options={"effort_weight": 0.3}'
+    assert "gamma=0.9" in cmd
+
+
+def test_an_unknown_training_setting_is_refused(tmp_path):
+    p = write(tmp_path, """
+        define:
+          mine: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0], set: {gama: 0.9}}}
+        grids:
+          - {controllers: [mine], plants: [fir], scenarios: [sim1]}
+        """)
+    refused(p, 2, "unknown ddpg setting", "gama")
 
 
 def test_a_zero_training_budget_is_refused(tmp_path):
