@@ -106,6 +106,9 @@ class CommonConfig:
     """Behaviour cloning: design options of the teacher (``DesignContext.options``), e.g.
     {"sensor_noise_v": 0.1, "effort_weight": 0.3}: a less aggressive, more robust LQG (see
     agents/policies/README.md for how the robust policies' teacher was chosen)."""
+    bc_model: str = "fir"
+    """Behaviour cloning: the teacher's design model (``DesignContext.model``: fir, ode, ode-corrected);
+    an agent trained on ``ode`` clones a teacher designed on ``ode``."""
     bc_plant: str = ""
     """Behaviour cloning: plant the teacher runs on to make the data ("": ``plant``). Cloning a robust
     LQG on ``perturbed:TIER`` data gave loop-unstable clones; on ``fir`` data the clone works."""
@@ -234,7 +237,7 @@ def warm_start(cfg, resume: bool, log=None) -> tuple[dict | None, dict, float]:
     bc = behaviour_clone(actor, cfg, log)
     opts = getattr(cfg, "bc_teacher_options", {}) or {}
     teacher = cfg.bc_teacher + (f" {opts}" if opts else "")
-    return actor.state_dict(), {"variant": f"behaviour-cloned from {teacher!r} (fir model, {cfg.scenario} "
+    return actor.state_dict(), {"variant": f"behaviour-cloned from {teacher!r} ({cfg.bc_model} model, {cfg.scenario} "
                                            f"exciter, on {getattr(cfg, 'bc_plant', '') or cfg.plant}), then fine-tuned by RL on {cfg.plant}", "bc": bc}, bc["wall_s"]
 
 
@@ -610,7 +613,7 @@ def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = No
     log = log or (lambda m: print(m, file=sys.stderr))
     t0 = time.perf_counter()
     bc_plant = getattr(cfg, "bc_plant", "") or cfg.plant
-    ctx = DesignContext(model="fir", plant=bc_plant, scenario=cfg.scenario, batch_size=cfg.bc_rows,
+    ctx = DesignContext(model=cfg.bc_model, plant=bc_plant, scenario=cfg.scenario, batch_size=cfg.bc_rows,
                         seed=5000 + cfg.seed, options=dict(getattr(cfg, "bc_teacher_options", {}) or {}))
     teacher = make_controller(cfg.bc_teacher, ctx)
     params = [p for n, p in actor.named_parameters() if cfg.actor_bias or not n.endswith("bias")]
@@ -653,7 +656,7 @@ def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = No
     ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
     log(f"[bc {cfg.bc_teacher}] cloned actor on sim1: RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
         f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %")
-    return {"teacher": cfg.bc_teacher, "teacher_options": dict(ctx.options), "teacher_model": "fir",
+    return {"teacher": cfg.bc_teacher, "teacher_options": dict(ctx.options), "teacher_model": cfg.bc_model,
             "plant": bc_plant, "scenario": cfg.scenario, "rounds": rounds,
             "wall_s": round(time.perf_counter() - t0, 1), "sim1_quick_eval": ev}
 
