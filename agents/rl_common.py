@@ -129,6 +129,10 @@ class CommonConfig:
     ``bc_epochs`` of Adam regression follow."""
     bc_embed_scale: float = 0.05
     """lsq-embed: first-layer scale (pre-activation = scale x obs_scale x obs; keeps tanh near-linear)."""
+    bc_ridge: float = 0.0
+    """lsq-embed: ridge of the least-squares map, relative to the mean observation power (0: plain least
+    squares, the shipped policies). Plants with tiny sensor signals (``ode``: ~5 mV RMS) give a
+    collinear, large map that the float32 tanh network cannot carry; a small ridge fixes that."""
     bc_lr: float = 1e-3
     """Behaviour cloning: Adam learning rate."""
     effort_weight: float = 0.0
@@ -579,12 +583,16 @@ def teacher_rollout(teacher, plant: str, scenario: str, rows: int, steps: int, s
     return obs.reshape(-1, OBS_DIM), lab.reshape(-1, N_ACT)
 
 
-def embed_linear_map(actor: ActorMLP, obs: np.ndarray, drives: np.ndarray, scale: float) -> float:
+def embed_linear_map(actor: ActorMLP, obs: np.ndarray, drives: np.ndarray, scale: float, ridge: float = 0.0) -> float:
     """Set ``actor`` (hidden widths >= 200) so that actor(obs) ~= obs @ K, with K the least-squares
     map (200, 4) from ``obs`` (N, 200) V to ``drives`` (N, 4) V: layer 1 = scale * [I; 0], layers 2..
     = [I 0; 0 0] (the tanh units stay near-linear), output = K^T / (2 * scale * obs_scale), so that
     2 tanh(.) ~= the teacher. Biases 0. Returns the relative residual of the least-squares fit."""
-    k, *_ = np.linalg.lstsq(obs, drives, rcond=None)
+    if ridge > 0:   # relative to the mean observation power: keeps K small where the lags are collinear
+        gram = obs.T @ obs
+        k = np.linalg.solve(gram + ridge * np.trace(gram) / gram.shape[0] * np.eye(gram.shape[0]), obs.T @ drives)
+    else:
+        k, *_ = np.linalg.lstsq(obs, drives, rcond=None)
     res = float(((obs @ k - drives) ** 2).sum() / max((drives ** 2).sum(), 1e-30))
     lin = [m for m in actor.net if isinstance(m, nn.Linear)]
     with torch.no_grad():
@@ -630,7 +638,8 @@ def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = No
         obs, lab = torch.cat(obs_all), torch.cat(lab_all)
         n = obs.shape[0]
         if cfg.bc_method == "lsq-embed" and min(actor.hidden) >= OBS_DIM:
-            lsq = embed_linear_map(actor, obs.double().numpy(), lab.double().numpy(), cfg.bc_embed_scale)
+            lsq = embed_linear_map(actor, obs.double().numpy(), lab.double().numpy(), cfg.bc_embed_scale,
+                                   getattr(cfg, "bc_ridge", 0.0))
             with torch.no_grad():
                 mse0 = float(((actor(obs) - lab) ** 2).mean())
             log(f"[bc {cfg.bc_teacher}] least-squares map: relative residual {lsq:.3g}; embedded MSE {mse0:.3g} V^2")

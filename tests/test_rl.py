@@ -149,6 +149,24 @@ def test_embedded_linear_map_reproduces_the_least_squares_gain():
     assert np.sqrt(((got - want) ** 2).mean()) < 0.03 * np.sqrt((want ** 2).mean())
 
 
+def test_a_small_ridge_embeds_the_ode_designed_lqg_that_plain_least_squares_cannot():
+    """On ``ode`` the sensors are ~5 mV and their 50 lags nearly collinear: the plain least-squares map
+    is large and its float32 tanh embedding far off the teacher; a relative ridge of 1e-6 keeps it on."""
+    from agents.base import DesignContext
+    from agents.registry import make_controller
+
+    teacher = make_controller("lqg", DesignContext(model="ode", plant="ode", scenario="noise", batch_size=4, seed=5000))
+    obs, drives = C.teacher_rollout(teacher, "ode", "noise", rows=4, steps=1500, seed=5000, probe_v=0.05)
+    obs, drives = obs.astype(np.float64), drives.astype(np.float64)
+    errs = {}
+    for ridge in (0.0, 1e-6):
+        actor = C.make_actor(C.CommonConfig())
+        C.embed_linear_map(actor, obs, drives, scale=0.05, ridge=ridge)
+        got = actor(torch.from_numpy(obs).float()).detach().numpy()
+        errs[ridge] = np.sqrt(((got - drives) ** 2).mean() / (drives ** 2).mean())
+    assert errs[1e-6] < 0.3 < 3.0 < errs[0.0], errs
+
+
 def test_actor_and_actor_controller_refuse_an_observation_of_the_wrong_size():
     from agents.mlp import ActorController
 

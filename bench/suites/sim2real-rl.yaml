@@ -1,8 +1,11 @@
-# Issue 8, part 3, the learning agents: DDPG and TD3 retrained from scratch on `fir`, `ode` and
-# `ode-corrected` (3 training seeds each, the budget of the `full` suite), evaluated on `rig` like
-# sim2real.yaml. NOT run on the team's 2 shared cores: 15 trainings of 200000 environment steps
-# are hours of CPU here. Run it on Ray or overnight:
-#   avcbench bench sim2real-rl --backend ray      (resumable; checkpoints cached under OUT/checkpoints)
+# Issue 8, part 3, the learning agents: DDPG and TD3 trained on `fir`, `ode` and `ode-corrected`
+# (3 training seeds each), evaluated on `rig` like sim2real.yaml. Pure RL does not learn this task on
+# any plant here (agents/policies/README.md, "Pure RL: what the critic knows"), so the agents use the
+# shipped policies' recipe on each training plant: the LQG designed on that plant's model
+# (`bc_model`), cloned from its own closed loop on that plant, then RL on the output layer; the final
+# weights are kept (`select: final`). A row's design model is its training plant.
+#   avcbench bench sim2real-rl      (resumable; the 18 trainings are cached under OUT/checkpoints)
+
 description: >-
   DDPG/TD3 trained on `fir`, `ode` and `ode-corrected` (3 training seeds each), evaluated on `rig`
   (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine; 30 s scored after 5 s.
@@ -12,12 +15,18 @@ require_all: false
 evaluation: {seconds: 30, warmup: 5, model: fir}
 
 define:
-  ddpg@fir: {train: {agent: ddpg, plant: fir, steps: 200000, seeds: [0, 1, 2]}}
-  ddpg@ode: {train: {agent: ddpg, plant: ode, steps: 200000, seeds: [0, 1, 2]}}
-  ddpg@ode-corrected: {train: {agent: ddpg, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2]}}
-  td3@fir: {train: {agent: td3, plant: fir, steps: 200000, seeds: [0, 1, 2]}}
-  td3@ode: {train: {agent: td3, plant: ode, steps: 200000, seeds: [0, 1, 2]}}
-  td3@ode-corrected: {train: {agent: td3, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2]}}
+  ddpg@fir: {train: {agent: ddpg, plant: fir, steps: 200000, seeds: [0, 1, 2], set: &fir
+             {threads: 1, bc_teacher: lqg, bc_model: fir, bc_epochs: 0, bc_ridge: 1.0e-6, actor_trainable: last, lr_actor: 3.0e-6,
+              select: final, eval_every_steps: 0}}}
+  ddpg@ode: {train: {agent: ddpg, plant: ode, steps: 200000, seeds: [0, 1, 2], set: &ode
+             {threads: 1, bc_teacher: lqg, bc_model: ode, bc_epochs: 0, bc_ridge: 1.0e-6, actor_trainable: last, lr_actor: 3.0e-6,
+              select: final, eval_every_steps: 0}}}
+  ddpg@ode-corrected: {train: {agent: ddpg, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set: &odec
+             {threads: 1, bc_teacher: lqg, bc_model: ode-corrected, bc_epochs: 0, bc_ridge: 1.0e-6, actor_trainable: last,
+              lr_actor: 3.0e-6, select: final, eval_every_steps: 0}}}
+  td3@fir: {train: {agent: td3, plant: fir, steps: 200000, seeds: [0, 1, 2], set: *fir}}
+  td3@ode: {train: {agent: td3, plant: ode, steps: 200000, seeds: [0, 1, 2], set: *ode}}
+  td3@ode-corrected: {train: {agent: td3, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set: *odec}}
 
 grids:
   - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected, td3@fir, td3@ode, td3@ode-corrected]
