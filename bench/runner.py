@@ -355,21 +355,35 @@ def _options(pairs) -> dict | None:
 
 
 def train_job(job: dict) -> dict:
-    """Retrain one policy with ``avcbench train`` (the contract's command) into ``job['out']``."""
+    """Retrain one policy with ``avcbench train`` (the contract's command). ``job['out']`` receives the
+    actor file the cells load; the training checkpoint and the learning curve land beside it
+    (``.ckpt``, ``.curve.csv``/``.png``). Nothing appears under those names unless training finished."""
+    from agents.rl_common import actor_file_for
+
     _limit_threads()
     t0 = time.perf_counter()
     t = job["train"]
     out = Path(job["out"])
     try:
-        with atomic_path(out) as tmp:
+        with atomic_path(out.with_suffix(".ckpt")) as tmp:
             cmd = [sys.executable, "-m", "bench.cli", "train", t["agent"], "--plant", t["plant"],
                    "--steps", str(t["steps"]), "--seed", str(job["seed"]), "--out", str(tmp)]
             for key, val in sorted(t.get("set", {}).items()):
                 cmd += ["--set", f"{key}={val if isinstance(val, str) else json.dumps(val)}"]
-            proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-            if proc.returncode != 0:
-                tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
-                raise RuntimeError(f"`{' '.join(cmd[2:])}` exited {proc.returncode}: {tail[0]}")
+            # where ``avcbench train --out tmp`` puts the actor file and the curve (rl_common.Curve.write)
+            side = [actor_file_for(tmp)] + [tmp.with_suffix("").with_suffix(ext) for ext in (".curve.csv", ".curve.png")]
+            try:
+                proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+                if proc.returncode != 0:
+                    tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+                    raise RuntimeError(f"`{' '.join(cmd[2:])}` exited {proc.returncode}: {tail[0]}")
+                for ext, src in zip((".curve.csv", ".curve.png"), side[1:]):
+                    if src.exists():
+                        os.replace(src, out.with_suffix(ext))
+                os.replace(side[0], out)      # the actor file last: its presence means "trained"
+            finally:
+                for f in side:
+                    f.unlink(missing_ok=True)
         return {"ok": True, "wall_s": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001
         return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}

@@ -174,6 +174,23 @@ def test_training_settings_reach_the_train_command_and_key_the_cache(tmp_path, m
     assert "gamma=0.9" in cmd
 
 
+def test_a_suite_training_job_leaves_a_loadable_actor_file_and_its_checkpoint(tmp_path):
+    from agents.mlp import load_actor
+    from bench import runner
+
+    train = {"agent": "ddpg", "plant": "fir", "steps": 400,
+             "set": {"num_envs": 4, "learning_starts": 80, "batch_size": 16, "buffer_size": 2000,
+                     "critic_warmup_updates": 2, "eval_every_steps": 0, "threads": 1, "reward_scale": 20.0, "curve_every_steps": 80,
+                     "select": "final"}}
+    out = tmp_path / "ddpg-s0.pt"
+    res = runner.train_job({"train": train, "seed": 0, "out": str(out)})
+    assert res["ok"], res
+    actor, meta = load_actor(out)                      # an actor file, not the training checkpoint
+    assert meta["agent"] == "ddpg" and meta["provenance"]["config"]["num_envs"] == 4
+    assert out.with_suffix(".ckpt").is_file() and out.with_suffix(".curve.csv").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []   # no temporary left
+
+
 def test_an_unknown_training_setting_is_refused(tmp_path):
     p = write(tmp_path, """
         define:
