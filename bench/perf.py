@@ -12,7 +12,10 @@ Keys (``--json``): the contract's ``plant_steps_per_s`` {"1","64","1024","8192"}
 with ``env_error`` when it cannot be built), and: ``env_step_only_steps_per_s`` (the same env, ``env.step``
 alone, no ``step_mdp``/``maybe_reset``), ``plant_steps_per_cpu_s``,
 ``plant_steps_per_s_float64``, ``fir_blas_baseline_steps_per_s`` (the plant stepped by its BLAS history
-at every batch size, for comparison in the same run), ``fir_kernel`` (how batches are stepped), ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
+at every batch size, for comparison in the same run), ``fir_numba_steps_per_s`` (B >= 1024 stepped by
+the numba kernel, where float32 uses the C kernel: its fallback, same run), ``fir_kernel`` (how batches
+are stepped), ``fir_c_pooled_share`` (per B, the share of those steps the C kernel ran on its thread
+pool rather than on the caller alone: it chooses by measuring both as it goes), ``fir_per_row_steps_per_s`` (B different plants), ``rig_steps_per_s``,
 ``gym_env_steps_per_s`` (one ``avcbench/FIR-v0`` env), ``identify_ls_60s_s`` (least squares, all 20
 paths jointly, from one 60 s record) with its split, ``peak_memory_mb_b8192`` (tracemalloc peak while
 building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.evaluate("none", "fir",
@@ -73,8 +76,11 @@ def _cycle(plant, drives: np.ndarray):
     return step
 
 
-def fir_rates(batches, dtype=np.float32, per_row: bool = False, seconds: float = 0.3, repeats: int = 3) -> dict:
-    """{str(B): (wall, cpu) plant-steps/s} of the shipped ``fir`` plant (or B perturbed members)."""
+def fir_rates(batches, dtype=np.float32, per_row: bool = False, seconds: float = 0.3, repeats: int = 3,
+              pooled: dict | None = None) -> dict:
+    """{str(B): (wall, cpu) plant-steps/s} of the shipped ``fir`` plant (or B perturbed members).
+    ``pooled``, if given, receives {str(B): share of the steps the C kernel ran on its thread pool}
+    (it chooses pool or caller alone online; absent where another kernel stepped)."""
     from plants.fir import FIRPlant, load_fir_plant
 
     nominal = load_fir_plant().weights
@@ -87,6 +93,9 @@ def fir_rates(batches, dtype=np.float32, per_row: bool = False, seconds: float =
         else:
             plant = FIRPlant(nominal, batch_size=b, dtype=dtype)
         out[str(b)] = _rate(_cycle(plant, _drives(b, dtype)), b, seconds, repeats)
+        hist = getattr(plant, "_hist", None)
+        if pooled is not None and getattr(hist, "kernel", None) == "c":
+            pooled[str(b)] = hist.pool_share
     return out
 
 
@@ -94,19 +103,22 @@ def blas_baseline_rates(batches, dtype=np.float32, seconds: float = 0.3, repeats
     """{str(B): (wall, cpu)} of the shipped ``fir`` plant stepped by its BLAS history at every batch size
     (``FIRPlant(kernel="blas")``: one single-threaded (4, 5N) @ (5N, B) product per step), for comparison
     with the default in the same run."""
-    from plants.fir import FIRPlant, load_fir_plant
-
-    nominal = load_fir_plant().weights
-    return {str(b): _rate(_cycle(FIRPlant(nominal, batch_size=b, dtype=dtype, kernel="blas"), _drives(b, dtype)),
-                          b, seconds, repeats) for b in batches}
+    return kernel_rates(batches, "blas", dtype, seconds=seconds, repeats=repeats)
 
 
 def fir_kernel_info() -> dict:
-    """How batches are stepped: block width, the batch from which the compiled kernel is used, threads."""
-    from plants import fir_kernel
+    """How batches are stepped: block width, the kernel and threads per dtype, the batch from which the
+    compiled kernel is used, the C kernel's build (or why it is not used) and numba's threading layer."""
+    from plants import _fir_c, fir_kernel
 
-    info = {"block": fir_kernel.BLOCK, "compiled_from_batch": fir_kernel.COMPILED_FROM_BATCH,
-            "threads": fir_kernel.compiled_threads()}
+    info = {"block": fir_kernel.BLOCK,
+            "float32": "c" if fir_kernel.c_kernel(np.float32) is not None else "numba",
+            "float64": "numba",
+            "compiled_from_batch": {"float32": fir_kernel.compiled_from_batch(np.float32),
+                                    "float64": fir_kernel.compiled_from_batch(np.float64)},
+            "c_threads": fir_kernel.c_threads(), "c_pool_from_batch": fir_kernel.C_POOL_FROM_BLOCKS * fir_kernel.BLOCK,
+            "c_prefetch_rows": fir_kernel.C_PREFETCH_ROWS, "numba_threads": fir_kernel.compiled_threads()}
+    info.update(_fir_c.status())
     try:
         import numba
 
@@ -116,6 +128,25 @@ def fir_kernel_info() -> dict:
     except ImportError as exc:  # pragma: no cover
         info["numba"] = f"unavailable: {exc}"
     return info
+
+
+def kernel_rates(batches, kernel: str, dtype=np.float32, per_row: bool = False, seconds: float = 0.3,
+                 repeats: int = 3) -> dict:
+    """{str(B): (wall, cpu)} of the shipped ``fir`` plant (or B perturbed members) stepped by one
+    history kind at every batch size (``FIRPlant(kernel=...)``: "blas", "numba" or "compiled"), for
+    comparison with the default in the same run."""
+    from plants.fir import FIRPlant, load_fir_plant
+
+    nominal = load_fir_plant().weights
+    out = {}
+    for b in batches:
+        if per_row:
+            rng = np.random.default_rng(b)
+            plant = FIRPlant(nominal[None] * (1 + 0.1 * rng.standard_normal((b, 1, 1, 1))), dtype=dtype, kernel=kernel)
+        else:
+            plant = FIRPlant(nominal, batch_size=b, dtype=dtype, kernel=kernel)
+        out[str(b)] = _rate(_cycle(plant, _drives(b, dtype)), b, seconds, repeats)
+    return out
 
 
 def rig_rates(batches, seconds: float = 0.3, repeats: int = 3) -> dict:
@@ -315,13 +346,19 @@ def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=R
     except ImportError:
         pass
     say("fir plant, float32")
-    r32 = fir_rates(plant_batches, np.float32, seconds=seconds, repeats=repeats)
+    pooled: dict = {}
+    r32 = fir_rates(plant_batches, np.float32, seconds=seconds, repeats=repeats, pooled=pooled)
     report["plant_steps_per_s"] = {b: v[0] for b, v in r32.items()}
     report["plant_steps_per_cpu_s"] = {b: v[1] for b, v in r32.items()}
     report["fir_kernel"] = fir_kernel_info()
+    report["fir_c_pooled_share"] = pooled
     say("fir step, BLAS baseline")
     report["fir_blas_baseline_steps_per_s"] = {b: v[0] for b, v in blas_baseline_rates(
         [b for b in plant_batches if b > 1], np.float32, seconds=seconds, repeats=repeats).items()}
+    if report["fir_kernel"]["float32"] == "c":
+        say("fir step, numba kernel (the C kernel's fallback)")
+        report["fir_numba_steps_per_s"] = {b: v[0] for b, v in kernel_rates(
+            [b for b in plant_batches if b >= 1024], "numba", np.float32, seconds=seconds, repeats=repeats).items()}
     say("fir plant, float64")
     report["plant_steps_per_s_float64"] = {b: v[0] for b, v in
                                            fir_rates(plant_batches, np.float64, seconds=seconds, repeats=repeats).items()}
@@ -366,6 +403,9 @@ def format_report(rep: dict) -> str:
     if "fir_blas_baseline_steps_per_s" in rep:
         lines.append("fir step, BLAS baseline (same run): " + ", ".join(
             f"B={b} {m(v)}" for b, v in rep["fir_blas_baseline_steps_per_s"].items()))
+    if "fir_numba_steps_per_s" in rep:
+        lines.append("fir step, numba kernel (same run): " + ", ".join(
+            f"B={b} {m(v)}" for b, v in rep["fir_numba_steps_per_s"].items()))
     if "fir_kernel" in rep:
         lines.append("fir batch kernel: " + ", ".join(f"{k} {v}" for k, v in rep["fir_kernel"].items()))
     lines.append("fir per-row weights: " + ", ".join(f"B={b} {m(v)}" for b, v in rep["fir_per_row_steps_per_s"].items()))

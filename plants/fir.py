@@ -10,8 +10,10 @@ rows, the window of the last N samples always one contiguous block of 5N rows. E
 new sample just above the current window and moves the window up by one sample; when the window
 reaches the top of the buffer the newest N-1 samples are copied to the bottom (once every R-N+1 steps).
 A single plant (B = 1) keeps a 1-D history and uses one numpy matrix-vector product; a batch keeps
-one of the histories of ``plants.fir_kernel``: one BLAS product per step below 2048 rows, a compiled
-kernel on column blocks from there (``avcbench perf`` measures both in the same run). Numerics are those of the direct convolution sum, in the same
+one of the histories of ``plants.fir_kernel``: in float32 the C kernel on column blocks from 2 rows
+(AVX2/FMA, compiled on first use; numba where no compiler or AVX2 is found); in float64 one BLAS
+product per step below 2048 rows and the numba kernel from there (``fir_kernel.compiled_from_batch``;
+``avcbench perf`` measures the variants in the same run). Numerics are those of the direct convolution sum, in the same
 order for every batch layout and thread count (the tests compare stepping with ``np.convolve`` per
 path to 1e-12, and batched with single-plant stepping).
 """
@@ -36,7 +38,7 @@ class FIRPlant(Plant):
 
     def __init__(self, weights: np.ndarray, batch_size: int | None = None, dtype=np.float64,
                  name: str = "fir", fs_hz: float = 1000.0, kernel: str = "auto"):
-        w = np.asarray(weights, dtype=np.float64)
+        w = np.array(weights, dtype=np.float64)   # a copy: set_rows writes into it
         if w.ndim == 3:
             shared = True
             b = 1 if batch_size is None else batch_size
