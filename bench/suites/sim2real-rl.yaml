@@ -4,11 +4,12 @@
 # shipped policies' recipe on each training plant: the LQG designed on that plant's model
 # (`bc_model`), cloned from its own closed loop on that plant, then RL on the output layer; the final
 # weights are kept (`select: final`). A row's design model is its training plant.
-#   avcbench bench sim2real-rl      (resumable; the 18 trainings are cached under OUT/checkpoints)
+#   avcbench bench sim2real-rl      (resumable; the 9 DDPG trainings are cached under OUT/checkpoints)
 
 description: >-
-  DDPG/TD3 trained on `fir`, `ode` and `ode-corrected` (3 training seeds each), evaluated on `rig`
-  (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine; 30 s scored after 5 s.
+  DDPG trained on `fir`, `ode` and `ode-corrected` (3 training seeds each; the recipe of the shipped
+  policies with the LQG designed on the training plant's model), evaluated on `rig` (emulated
+  experiments) under sim1, exp2, exp3 and a 55 Hz sine; 30 s scored after 5 s.
 
 require_all: false
 
@@ -29,7 +30,8 @@ define:
   td3@ode-corrected: {train: {agent: td3, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set: *odec}}
 
 grids:
-  - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected, td3@fir, td3@ode, td3@ode-corrected]
+  # TD3 (td3@*, defined above) is left out of the grid for the 2-core budget: add it here to run it
+  - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected]
     plants: [rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
