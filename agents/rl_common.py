@@ -99,7 +99,7 @@ class CommonConfig:
     linear change of the actor's gain, for fine-tuning a warm-started actor without detuning it)."""
     bc_teacher: str = ""
     """Variant switch. "" (default): pure RL from a near-zero actor. A controller name (e.g. "lqg",
-    "fxlms-fb", built by ``agents.registry.make_controller`` on the ``fir`` model): the actor is first
+    "fxlms-fb", built by ``agents.registry.make_controller`` on the ``bc_model`` model): the actor is first
     warm-started by behaviour cloning from that controller's actions on ``plant`` under ``scenario``
     (``behaviour_clone``), then fine-tuned by the RL agent. The provenance records the variant."""
     bc_teacher_options: dict = field(default_factory=dict)
@@ -611,7 +611,7 @@ def embed_linear_map(actor: ActorMLP, obs: np.ndarray, drives: np.ndarray, scale
 
 def behaviour_clone(actor: ActorMLP, cfg, log: Callable[[str], None] | None = None) -> dict:
     """Warm-start ``actor`` in place by regression (MSE, volts) onto the actions of controller
-    ``cfg.bc_teacher`` (designed on the ``fir`` model) on ``cfg.plant`` under ``cfg.scenario``
+    ``cfg.bc_teacher`` (designed on the ``cfg.bc_model`` model) on ``cfg.plant`` under ``cfg.scenario``
     (the training exciter): one teacher-driven round, then ``cfg.bc_dagger_rounds`` DAgger rounds.
     Exciter seeds 5000+ (never the evaluation seeds). Biases stay 0 unless ``cfg.actor_bias``.
     Returns a summary dict for the provenance."""
