@@ -55,7 +55,10 @@ LQ_DEFAULTS = {
     "sensor_noise_v": 1e-3,      # LQG: sensor noise RMS assumed by the Kalman filter
     "disturbance_rms_v": 0.3,    # LQG: RMS of x0 assumed by the Kalman filter
     "model_order": 0,            # LQG: balanced truncation of the design model to this many states (0: exact)
+    "stable_compensator": False,  # LQG: raise sensor_noise_v until the compensator itself is stable
 }
+# stable_compensator: sensor_noise_v * 10^(k/8), k = 0..STABLE_SEARCH_STEPS (3 decades, 8 per decade)
+STABLE_SEARCH_STEPS = 24
 DISTURBANCES = ("band", "scenario")
 
 
@@ -234,6 +237,15 @@ def kalman_gain(a, c, g, qn: float, rn: float):
     lt, p = _riccati_gain(ad.T, c.T, qq, rr, np.zeros((ad.shape[0], c.shape[0])))
     # dlqe's L = A P C' (C P C' + R)^-1 = (the dual LQ gain)'
     return lt.T, p, np.linalg.eigvals(ad - lt.T @ c)
+
+
+def compensator_radius(a, b, c, d, k, l) -> float:
+    """Spectral radius of the LQG compensator on its own (drives unclipped), i.e. of
+    F = A - BK - LC + LDK (``LQG.frozen_state_space``). Above 1 the compensator is unstable: the loop
+    is stable only while the plant's gain is what the model says wherever those poles sit, and a
+    plant with less gain there (a model that overstates it out of band) closes an unstable loop."""
+    ad = a.toarray() if sp.issparse(a) else np.asarray(a)
+    return float(np.max(np.abs(np.linalg.eigvals(ad - b @ k - l @ c + l @ d @ k))))
 
 
 def ar_output_variance(a: np.ndarray, n: int = 20000) -> float:
@@ -426,7 +438,9 @@ class LQG(_LQBase):
     ``disturbance`` ("band" default; "scenario" gives it the tones, which DDPG is not given),
     ``resonator_radius``, ``band_lo_hz``, ``band_hi_hz``, ``sensor_noise_v`` (1e-3 V),
     ``disturbance_rms_v`` (0.3 V), ``model_order`` (0: the exact FIR realisation; n > 0: its
-    balanced truncation to n states). Measured on the shipped model, where the large out-of-band gains
+    balanced truncation to n states), ``stable_compensator`` (False; True: the least sensor noise
+    ``sensor_noise_v * 10^(k/8)``, k = 0..24, whose compensator is itself stable, a design-time
+    robustness rule that uses the model only; ``info()["sensor_noise_design_v"]`` says which). Measured on the shipped model, where the large out-of-band gains
     dominate the Hankel singular values: 80 states leave a 27 % error in the 55 Hz response (relative
     to the largest in-band gain) and 150 states leave 5 %; only the Hankel rank (196) is exact. So the
     default stays exact, and the design speed comes from doubling and the cache instead.
@@ -458,8 +472,19 @@ class LQG(_LQBase):
             *real, self.hsv = cached("balred", reduce_fir_realisation, *real, opts["model_order"])
         self._design(*real, nilpotent=not self.reduced)
         qn = opts["disturbance_rms_v"] ** 2 / ar_output_variance(self.ar)
-        self.qn, self.rn = qn, opts["sensor_noise_v"] ** 2
-        self.l, self.p_kf, self.eig_kf = cached("dlqe", kalman_gain, self.a, self.c, self.g, qn, self.rn)
+        self.sensor_noise_design_v = sn = opts["sensor_noise_v"]
+        steps = STABLE_SEARCH_STEPS if opts["stable_compensator"] else 0
+        for k in range(steps + 1):
+            sn = opts["sensor_noise_v"] * 10 ** (k / 8)
+            self.l, self.p_kf, self.eig_kf = cached("dlqe", kalman_gain, self.a, self.c, self.g, qn, sn ** 2)
+            self.compensator_radius = compensator_radius(self.a, self.b, self.c, self.d, self.k, self.l)
+            if self.compensator_radius < 1.0:
+                break
+        else:
+            require(not steps, f"lqg: no stable compensator up to sensor_noise_v = {sn:.3g} V "
+                               f"(spectral radius {self.compensator_radius:.4f}); raise effort_weight")
+        self.sensor_noise_design_v = sn
+        self.qn, self.rn = qn, sn ** 2
         self.spectral_radius_estimator = float(np.max(np.abs(self.eig_kf)))
         self.form = self.observer_form()
         am, bm, cm, dm, f, bf, df = self.form
@@ -488,6 +513,8 @@ class LQG(_LQBase):
     def info(self) -> dict:
         out = super().info()
         out["spectral_radius_estimator"] = self.spectral_radius_estimator
+        out["spectral_radius_compensator"] = self.compensator_radius
+        out["sensor_noise_design_v"] = self.sensor_noise_design_v
         out["filtered_states"] = int(self.nx)
         if self.reduced:
             out["model_order"] = int(self.options["model_order"])

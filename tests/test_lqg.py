@@ -162,3 +162,39 @@ def test_balanced_truncation_to_the_hankel_rank_is_exact_in_band():
         exact = np.einsum("jik,k->ji", w, zi ** -np.arange(w.shape[2]))
         red = d + c @ np.linalg.solve(zi * np.eye(a.shape[0]) - a, b)
         assert np.abs(red - exact).max() <= 1e-5 * np.abs(exact).max()
+
+
+def test_stable_compensator_takes_the_least_sensor_noise_whose_compensator_is_stable():
+    """The design-time rule (option stable_compensator): on the ode-corrected model the default
+    design's compensator has poles outside the unit circle; the rule raises sensor_noise_v by
+    eighth-decades to the first whose compensator is stable, and the step before it is not."""
+    from agents.lqr import compensator_radius, kalman_gain
+
+    default = LQG(DesignContext(model="ode-corrected"))
+    assert default.info()["sensor_noise_design_v"] == 1e-3
+    assert default.info()["spectral_radius_compensator"] > 1.0
+    ruled = LQG(DesignContext(model="ode-corrected", options={"stable_compensator": True}))
+    info = ruled.info()
+    k = round(8 * np.log10(info["sensor_noise_design_v"] / 1e-3))
+    assert k >= 1 and np.isclose(info["sensor_noise_design_v"], 1e-3 * 10 ** (k / 8))
+    assert info["spectral_radius_compensator"] < 1.0
+    assert np.isclose(info["spectral_radius_compensator"],
+                      np.abs(np.linalg.eigvals(ruled.frozen_state_space()[0])).max())
+    before = 1e-3 * 10 ** ((k - 1) / 8)
+    l_before = kalman_gain(ruled.a, ruled.c, ruled.g, ruled.qn, before ** 2)[0]
+    assert compensator_radius(ruled.a, ruled.b, ruled.c, ruled.d, ruled.k, l_before) >= 1.0
+
+
+def test_ode_corrected_lqg_with_a_stable_compensator_reduces_every_sensor_on_the_rig():
+    """Sim-to-real (emulated experiment): designed on the residual loop's corrected model, the
+    default LQG amplifies the vibration on the rig; with the stable-compensator rule it lowers
+    every sensor's RMS by more than half (30 s: 73-76 %, leaderboard/sim2real.md)."""
+    from bench.evaluate import evaluate
+
+    rms = {}
+    for label, opts in (("default", {}), ("stable", {"stable_compensator": True})):
+        ev = evaluate("lqg", plant="rig", scenario="sim1", seconds=4.0, warmup=2.0, model="ode-corrected",
+                      options=opts)
+        rms[label] = np.array(ev.results[0]["rms"]["reduction_pct"])
+    assert (rms["default"] < 0).all(), rms
+    assert (rms["stable"] > 50).all(), rms

@@ -25,17 +25,27 @@ define:
   ddpg@ode-corrected: {train: {agent: ddpg, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set: &odec
              {threads: 1, bc_teacher: lqg, bc_model: ode-corrected, bc_epochs: 0, bc_ridge: 1.0e-6, actor_trainable: last,
               lr_actor: 3.0e-6, select: final, eval_every_steps: 0}}}
+  # the same recipe with the teacher designed by the rule "the compensator itself is stable"
+  # (lqg option stable_compensator, agents/lqr.py). On `ode` the rule keeps the default design (its
+  # compensator is stable already: spectral radius 0.972), so ddpg@ode is that row as well.
+  ddpg-sc@fir: {train: {agent: ddpg, plant: fir, steps: 200000, seeds: [0, 1, 2], set:
+             {threads: 1, bc_teacher: lqg, bc_model: fir, bc_teacher_options: {stable_compensator: true}, bc_epochs: 0,
+              bc_ridge: 1.0e-6, actor_trainable: last, lr_actor: 3.0e-6, select: final, eval_every_steps: 0}}}
+  ddpg-sc@ode-corrected: {train: {agent: ddpg, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set:
+             {threads: 1, bc_teacher: lqg, bc_model: ode-corrected, bc_teacher_options: {stable_compensator: true},
+              bc_epochs: 0, bc_ridge: 1.0e-6, actor_trainable: last, lr_actor: 3.0e-6, select: final, eval_every_steps: 0,
+              eval_plant: ode-corrected}}}
   td3@fir: {train: {agent: td3, plant: fir, steps: 200000, seeds: [0, 1, 2], set: *fir}}
   td3@ode: {train: {agent: td3, plant: ode, steps: 200000, seeds: [0, 1, 2], set: *ode}}
   td3@ode-corrected: {train: {agent: td3, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set: *odec}}
 
 grids:
   # TD3 (td3@*, defined above) is left out of the grid for the 2-core budget: add it here to run it
-  - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected]
+  - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected, ddpg-sc@fir, ddpg-sc@ode-corrected]
     plants: [rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
-  - controllers: [ddpg@fir, ddpg@ode, ddpg@ode-corrected]
+  - controllers: [ddpg@fir, ddpg@ode, ddpg@ode-corrected, ddpg-sc@fir, ddpg-sc@ode-corrected]
     plants: [rig]
     scenarios: [sim1]
     seeds: [0]

@@ -25,6 +25,11 @@ define:
   fxlms@ode-corrected: {controller: fxlms, model: ode-corrected}
   fxlms-fb@ode-corrected: {controller: fxlms-fb, model: ode-corrected}
   lqg@ode-corrected: {controller: lqg, model: ode-corrected}
+  # the same LQG with the design-time rule "the compensator itself must be stable" (agents/lqr.py):
+  # the least sensor noise (1e-3 V * 10^(k/8)) whose compensator has no pole outside the unit circle
+  lqg-sc: {controller: lqg, options: {stable_compensator: true}}
+  lqg-sc@ode: {controller: lqg, model: ode, options: {stable_compensator: true}}
+  lqg-sc@ode-corrected: {controller: lqg, model: ode-corrected, options: {stable_compensator: true}}
   # fxlms-id identifies the plant it runs on; the rig rings longer than the 50-tap model: 150 taps from 3 s
   fxlms-id-150: {controller: fxlms-id, options: {id_taps: 150, id_seconds: 3.0}}
 
@@ -35,8 +40,8 @@ grids:
     scenarios: [sim1, exp2, exp3]
     seeds: [0]
   # (b), (c): the design model changes, the rig stays; fir-designed rows for comparison
-  - controllers: [none, fxlms, fxlms-fb, lqg, ddpg, fxlms@ode, fxlms-fb@ode, lqg@ode,
-                  fxlms@ode-corrected, fxlms-fb@ode-corrected, lqg@ode-corrected]
+  - controllers: [none, fxlms, fxlms-fb, lqg, lqg-sc, ddpg, fxlms@ode, fxlms-fb@ode, lqg@ode, lqg-sc@ode,
+                  fxlms@ode-corrected, fxlms-fb@ode-corrected, lqg@ode-corrected, lqg-sc@ode-corrected]
     plants: [rig]
     scenarios: ["tones:55", sim1]
     seeds: [0]
