@@ -35,17 +35,25 @@ define:
              {threads: 1, bc_teacher: lqg, bc_model: ode-corrected, bc_teacher_options: {stable_compensator: true},
               bc_epochs: 0, bc_ridge: 1.0e-6, actor_trainable: last, lr_actor: 3.0e-6, select: final, eval_every_steps: 0,
               eval_plant: ode-corrected}}}
+  # the ode teacher with an effort weight that lets it control its own model (1e-5; the default 0.1
+  # suits fir's 6x larger actuator gains, and the paper's reward has no effort term). Two DAgger rounds:
+  # the one-round clone of this teacher is unstable on ode itself
+  ddpg-loweffort@ode: {train: {agent: ddpg, plant: ode, steps: 200000, seeds: [0, 1, 2], set:
+             {threads: 1, bc_teacher: lqg, bc_model: ode, bc_teacher_options: {effort_weight: 1.0e-5}, bc_epochs: 0,
+              bc_dagger_rounds: 2, bc_ridge: 1.0e-6, actor_trainable: last, lr_actor: 3.0e-6, select: final, eval_every_steps: 0,
+              eval_plant: ode}}}
   td3@fir: {train: {agent: td3, plant: fir, steps: 200000, seeds: [0, 1, 2], set: *fir}}
   td3@ode: {train: {agent: td3, plant: ode, steps: 200000, seeds: [0, 1, 2], set: *ode}}
   td3@ode-corrected: {train: {agent: td3, plant: ode-corrected, steps: 200000, seeds: [0, 1, 2], set: *odec}}
 
 grids:
   # TD3 (td3@*, defined above) is left out of the grid for the 2-core budget: add it here to run it
-  - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected, ddpg-sc@fir, ddpg-sc@ode-corrected]
+  - controllers: [none, ddpg@fir, ddpg@ode, ddpg@ode-corrected, ddpg-sc@fir, ddpg-sc@ode-corrected,
+                  ddpg-loweffort@ode]
     plants: [rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
-  - controllers: [ddpg@fir, ddpg@ode, ddpg@ode-corrected, ddpg-sc@fir, ddpg-sc@ode-corrected]
+  - controllers: [ddpg@fir, ddpg@ode, ddpg@ode-corrected, ddpg-sc@fir, ddpg-sc@ode-corrected, ddpg-loweffort@ode]
     plants: [rig]
     scenarios: [sim1]
     seeds: [0]

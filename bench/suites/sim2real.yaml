@@ -30,6 +30,10 @@ define:
   lqg-sc: {controller: lqg, options: {stable_compensator: true}}
   lqg-sc@ode: {controller: lqg, model: ode, options: {stable_compensator: true}}
   lqg-sc@ode-corrected: {controller: lqg, model: ode-corrected, options: {stable_compensator: true}}
+  # the default effort weight (0.1) suits fir's actuator gains; our 3-DOF model's are 6x smaller in
+  # 50-60 Hz (0.036 vs 0.207 V/V RMS), so with it the ode design barely acts even on its own model.
+  # 1e-5 lets it control its own model (the paper's reward has no effort term)
+  lqg-loweffort@ode: {controller: lqg, model: ode, options: {effort_weight: 1.0e-5}}
   # fxlms-id identifies the plant it runs on; the rig rings longer than the 50-tap model: 150 taps from 3 s
   fxlms-id-150: {controller: fxlms-id, options: {id_taps: 150, id_seconds: 3.0}}
 
@@ -40,7 +44,7 @@ grids:
     scenarios: [sim1, exp2, exp3]
     seeds: [0]
   # (b), (c): the design model changes, the rig stays; fir-designed rows for comparison
-  - controllers: [none, fxlms, fxlms-fb, lqg, lqg-sc, ddpg, fxlms@ode, fxlms-fb@ode, lqg@ode, lqg-sc@ode,
+  - controllers: [none, fxlms, fxlms-fb, lqg, lqg-sc, ddpg, fxlms@ode, fxlms-fb@ode, lqg@ode, lqg-sc@ode, lqg-loweffort@ode,
                   fxlms@ode-corrected, fxlms-fb@ode-corrected, lqg@ode-corrected, lqg-sc@ode-corrected]
     plants: [rig]
     scenarios: ["tones:55", sim1]
