@@ -294,11 +294,8 @@ def design_model(cell: dict) -> str:
 def base_name(cell: dict) -> str:
     """The row's controller without its design model: ``lqg@ode`` -> ``lqg``, ``lqg-sc@ode`` -> ``lqg-sc``
     (a named variant stays apart from its registry controller), ``ddpg@fir`` (trained) -> ``ddpg``."""
-    ctl = cell["controller"]
-    label, model = ctl["label"], design_model(cell)
-    if label.endswith(f"@{model}"):
-        return label[: -len(model) - 1]
-    return ctl["train"]["agent"] if ctl.get("train") else label
+    label, model = cell["controller"]["label"], design_model(cell)
+    return label[: -len(model) - 1] if label.endswith(f"@{model}") else label
 
 
 def sim2real_doc(records: list, suite, command: str, commit: str) -> dict:

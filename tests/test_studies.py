@@ -222,6 +222,22 @@ def test_the_sim2real_page_sets_quoted_paper_rows_beside_measured_emulated_exper
     assert {e["design_model"] for e in doc["rows"]["tones:55"]} == {"fir", "ode", "ode-corrected"}
 
 
+def test_a_named_variant_is_its_own_row_in_the_recovery_table():
+    """``lqg-sc@ode-corrected`` is compared with ``lqg-sc`` (designed on fir), not with ``lqg``."""
+    from bench.studies import base_name
+
+    def cell(label, name, model=None, train=None):
+        return {"controller": {"label": label, "name": name, "model": model, "train": train},
+                "evaluation": {"model": "fir"}}
+
+    assert base_name(cell("lqg", "lqg")) == "lqg"
+    assert base_name(cell("lqg@ode", "lqg", "ode")) == "lqg"
+    assert base_name(cell("lqg-sc", "lqg")) == "lqg-sc"
+    assert base_name(cell("lqg-sc@ode-corrected", "lqg", "ode-corrected")) == "lqg-sc"
+    assert base_name(cell("ddpg-sc@fir", "ddpg", train={"agent": "ddpg", "plant": "fir"})) == "ddpg-sc"
+    assert base_name(cell("mine", "ddpg", train={"agent": "ddpg", "plant": "ode"})) == "mine"
+
+
 def test_the_shipped_sim2real_suite_covers_the_four_parts():
     s = load_suite("sim2real")
     models = {(c.controller.model or c.evaluation.model) for c in s.cells}
