@@ -485,6 +485,36 @@ def exact_action_gradient(weights: np.ndarray, sensors_v: np.ndarray, gamma: flo
     return -2.0 * out
 
 
+def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0) -> dict:
+    """Stability of the closed loop of the actor linearised at obs = 0 with an FIR plant's secondary
+    paths: u(n) = J obs(n), obs(n) = [y(n-1), ..., y(n-50)], y(n) = sum_k G_k u(n-k) + disturbance.
+    J (4, 200) is the actor's Jacobian (V/V). The loop state [y(n-1..n-50), u(n-1..n-L+1)] evolves by
+    one matrix; its spectral radius < 1 is stability of the unclipped loop. Returns {"radius",
+    "frequency_hz" of the dominant pole, "gain_norm" (Frobenius norm of J)}."""
+    from plants.registry import design_model_weights
+
+    g = np.asarray(design_model_weights(plant))[:, 1:, :]            # (4 sensors, 4 actuators, L)
+    n_lag = g.shape[2]
+    was = actor.training
+    actor.eval()
+    jac = torch.autograd.functional.jacobian(lambda o: actor(o), torch.zeros(OBS_DIM)).detach().numpy().astype(np.float64)
+    actor.train(was)
+    ny, nu = OBS_DIM, N_ACT * (n_lag - 1)
+    m = np.zeros((ny + nu, ny + nu))
+    # y(n) = G_0 J Y + sum_{k>=1} G_k u(n-k); Y' = [y(n), Y[:-4]]; U' = [J Y, U[:-4]]
+    m[:4, :ny] = g[:, :, 0] @ jac
+    for k in range(1, n_lag):
+        m[:4, ny + 4 * (k - 1): ny + 4 * k] = g[:, :, k]
+    m[4:ny, :ny - 4] = np.eye(ny - 4)
+    if nu:
+        m[ny:ny + 4, :ny] = jac
+        m[ny + 4:, ny:ny + nu - 4] = np.eye(nu - 4)
+    ev = np.linalg.eigvals(m)
+    i = int(np.argmax(np.abs(ev)))
+    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
+            "gain_norm": float(np.linalg.norm(jac))}
+
+
 def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0.95, reward_scale: float = 1.0,
                           explore_v: float = 0.1, steps: int = 3000, batch: int = 64, seed: int = 777,
                           past_actions: bool = False) -> dict:
@@ -976,6 +1006,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                 next_eval += cfg.eval_every_steps
                 actor.eval()
                 ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
+                if cfg.eval_plant == "fir":
+                    ev["loop"] = linear_loop_radius(actor)
                 if getattr(cfg, "select_plant", ""):
                     ev["select"] = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds,
                                               batch=int(cfg.select_members))
@@ -992,7 +1024,9 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                 sel = ev.get("select")
                 bar.bar.write(f"[{agent}] {steps / 1e6:.2f} M steps, {wall():.0f} s: sim1 RMS red "
                               f"{np.round(ev['rms_red_pct'], 1).tolist()} %, worst PSD-peak red "
-                              f"{ev['worst_psd_pct']:.1f} %" + ("" if sel is None else
+                              f"{ev['worst_psd_pct']:.1f} %" + ("" if "loop" not in ev else
+                              f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz, "
+                              f"|J| {ev['loop']['gain_norm']:.3g}") + ("" if sel is None else
                               f"; {cfg.select_plant} worst member: PSD-peak {sel['worst_member_psd_pct']:.1f} %, "
                               f"RMS {sel['worst_member_rms_pct']:.1f} %"), file=sys.stderr)
                 if rr is not None:

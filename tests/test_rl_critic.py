@@ -113,3 +113,21 @@ def test_past_drives_are_recorded_newest_first_and_cleared_at_a_reset():
     t3 = col.step(a3)                      # the episode ends (max_steps 3): the next one starts without control
     assert bool(t3.get(("next", "done")).all())
     assert torch.all(col.past == 0)
+
+
+def test_the_linearised_loop_radius_says_when_a_policy_loop_goes_unstable():
+    """linear_loop_radius: the shipped DDPG's loop on fir is stable (radius < 1) and reduces the
+    vibration; the same policy with a 1.5x output layer crosses radius 1 and amplifies it."""
+    from agents.mlp import load_actor
+    from agents.rl_common import linear_loop_radius, quick_eval
+
+    actor, _ = load_actor("agents/policies/ddpg.pt")
+    nominal = linear_loop_radius(actor)
+    assert nominal["radius"] < 1.0 and 0 < nominal["frequency_hz"] < 500
+    assert (np.asarray(quick_eval(actor, "fir", "sim1", seconds=3, warmup_s=1)["rms_red_pct"]) > 50).all()
+    out = [m for m in actor.net if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        out.weight.mul_(1.5)
+    louder = linear_loop_radius(actor)
+    assert louder["radius"] > 1.0 and np.isclose(louder["gain_norm"], 1.5 * nominal["gain_norm"], rtol=0.05)
+    assert (np.asarray(quick_eval(actor, "fir", "sim1", seconds=3, warmup_s=1)["rms_red_pct"]) < 0).all()
