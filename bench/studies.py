@@ -477,11 +477,16 @@ def render_sim2real(doc: dict, suite, figures: dict) -> str:
     for (plant, scen), (path, leader) in figures.items():
         lines += [f"## PSD before/after: `{leader}` on `{plant}` / `{scen}` ({EMULATED})", "",
                   f"![PSD of {leader} on {plant}/{scen}]({path})", ""]
-    lines += ["## Learning agents", "",
-              "The shipped policies (trained on `fir`) enter as rows where their files exist; missing ones are listed "
-              "below as not available. Agents retrained on `ode` / `ode-corrected` are `train` controllers of the suite "
-              "`sim2real-rl` (DDPG and TD3, 200000 steps x 3 training seeds per model): not run on the team's two "
-              "shared cores, where that is hours of training; run `avcbench bench sim2real-rl --backend ray`.", ""]
+    trained = any(e["train_seed"] is not None for rows in doc["rows"].values() for e in rows)
+    lines += ["## Learning agents", ""]
+    if trained:
+        lines += ["The `train` rows (`AGENT@PLANT`) are agents retrained on PLANT by this suite, one row per training "
+                  "seed in seed order; the suite file gives each recipe.", ""]
+    else:
+        lines += ["The shipped policies (trained on `fir`) enter as rows where their files exist; missing ones are "
+                  "listed below as not available. Agents retrained on `ode` / `ode-corrected` are `train` controllers "
+                  "of the suite `sim2real-rl` (`avcbench bench sim2real-rl`; about 35 min on two cores, or "
+                  "`--backend ray`).", ""]
     if doc["training_not_run"]:
         lines += [f"- `{t['label']}`: {t['agent']} trained on `{t['trained_on']}`, {t['steps']} steps, seeds "
                   f"{t['seeds']}: not run ({doc['unavailable'].get(t['label'], '')})" for t in doc["training_not_run"]]
