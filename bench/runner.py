@@ -662,7 +662,7 @@ def _train_code_version() -> str:
     global _TRAIN_VERSION
     if _TRAIN_VERSION is None:
         h = hashlib.sha256(base_code_version().encode())
-        _hash_files(h, [p for d in ("bench", "deploy") for p in (ROOT / d).rglob("*.py") if "__pycache__" not in p.parts])
+        _hash_files(h, [p for d in ("agents", "bench", "deploy") for p in (ROOT / d).rglob("*.py") if "__pycache__" not in p.parts])
         _TRAIN_VERSION = h.hexdigest()
     return _TRAIN_VERSION
 

@@ -255,3 +255,17 @@ def test_a_train_controller_is_retrained_once_per_training_seed_and_evaluated_fr
     assert a != b                                   # two trainings, two different policies
     again = run_suite(s, tmp_path / "out", jobs=1, progress=False)
     assert len(jobs) == 2 and again.ran == 0        # checkpoints and cells both cached
+
+
+def test_the_training_cache_key_covers_the_agents_sources(monkeypatch):
+    """A suite's cached training is reused only while the code that trains is the same: the key hashes
+    agents/ (the algorithms), not only bench/, deploy/ and the plants."""
+    from bench import runner
+
+    seen = []
+    monkeypatch.setattr(runner, "_TRAIN_VERSION", None)
+    monkeypatch.setattr(runner, "_BASE_VERSION", "base")     # both restored after the test
+    monkeypatch.setattr(runner, "_hash_files", lambda h, files: seen.extend(files))
+    runner._train_code_version()
+    names = {(p.parent.name, p.name) for p in seen}
+    assert ("agents", "ddpg.py") in names and ("agents", "rl_common.py") in names
