@@ -184,6 +184,14 @@ class OffPolicyConfig(CommonConfig):
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
     explore_white_v: float = 0.002
     """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
+    loop_radius_max: float = 0.0
+    """Stability shield (0 = off): every ``loop_check_every`` updates after the critic warm-up, the
+    actor's loop linearised on the training plant's FIR model (``linear_loop_radius``) must have a
+    spectral radius <= this; otherwise the actor goes back to its last accepted weights, its Adam state
+    is cleared and its learning rate halved. Pure DDPG's collapse is a step across the stability
+    boundary out of band, where the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
+    loop_check_every: int = 100
+    """Updates between two shield checks (each costs ~0.5 s)."""
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -513,6 +521,43 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
     i = int(np.argmax(np.abs(ev)))
     return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
             "gain_norm": float(np.linalg.norm(jac))}
+
+
+class StabilityShield:
+    """The ``loop_radius_max`` option of the off-policy agents: keeps the actor's linearised loop on
+    the training plant's FIR model inside the radius, by going back to the last accepted weights."""
+
+    def __init__(self, actor: ActorMLP, opt_actor, cfg, log=None):
+        from plants.registry import design_model_weights
+
+        try:
+            design_model_weights(cfg.plant)
+        except Exception as exc:
+            raise BadInput(f"loop_radius_max needs an FIR training plant; {cfg.plant!r}: {exc}") from None
+        self.actor, self.opt, self.cfg = actor, opt_actor, cfg
+        self.log = log or (lambda m: print(m, file=sys.stderr))
+        self.safe = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+        self.rollbacks = 0
+        self.last_radius = float("nan")
+
+    def check(self, updates: int) -> None:
+        cfg = self.cfg
+        if updates <= getattr(cfg, "critic_warmup_updates", 0) or updates % max(1, int(cfg.loop_check_every)):
+            return
+        self.last_radius = r = linear_loop_radius(self.actor, cfg.plant)["radius"]
+        if r <= cfg.loop_radius_max:
+            self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+            return
+        with torch.no_grad():
+            self.actor.load_state_dict(self.safe)      # in place: the loss shares these tensors
+        self.rollbacks += 1
+        if self.opt is not None:
+            self.opt.state.clear()
+            for g in self.opt.param_groups:
+                g["lr"] *= 0.5
+        lr = self.opt.param_groups[0]["lr"] if self.opt is not None else float("nan")
+        self.log(f"[shield] update {updates}: loop radius {r:.4f} > {cfg.loop_radius_max}; back to the last "
+                 f"accepted actor, actor lr now {lr:.3g} (rollback {self.rollbacks})")
 
 
 def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0.95, reward_scale: float = 1.0,
@@ -965,6 +1010,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         curve.write(out.with_suffix(""))
         return prov
 
+    shield = StabilityShield(actor, parts["modules"].get("opt_actor"), cfg, log) \
+        if getattr(cfg, "loop_radius_max", 0.0) else None
     recent: list = []
     try:
         while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
@@ -991,6 +1038,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                 for _ in range(cfg.updates_per_step):
                     losses = update(rb.sample())
                     updates += 1
+                    if shield is not None:
+                        shield.check(updates)
             ret = col.pop_returns()
             bar.update(b, steps, updates, ret)
             if steps >= next_curve:

@@ -131,3 +131,35 @@ def test_the_linearised_loop_radius_says_when_a_policy_loop_goes_unstable():
     louder = linear_loop_radius(actor)
     assert louder["radius"] > 1.0 and np.isclose(louder["gain_norm"], 1.5 * nominal["gain_norm"], rtol=0.05)
     assert (np.asarray(quick_eval(actor, "fir", "sim1", seconds=3, warmup_s=1)["rms_red_pct"]) < 0).all()
+
+
+def test_the_stability_shield_takes_back_a_step_across_the_boundary():
+    """loop_radius_max: a step that makes the linearised loop unstable is undone (the last accepted
+    weights come back, the actor's Adam state is cleared and its learning rate halved); a step that
+    keeps it stable is accepted. The rig is no FIR model: refused."""
+    from agents.ddpg import DDPGConfig
+    from agents.mlp import load_actor
+    from agents.rl_common import StabilityShield
+    from plants.errors import BadInput
+
+    actor, _ = load_actor("agents/policies/ddpg.pt")
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    cfg = DDPGConfig(plant="fir", loop_radius_max=0.999, loop_check_every=1, critic_warmup_updates=0)
+    said = []
+    shield = StabilityShield(actor, opt, cfg, log=said.append)
+    start = {k: v.clone() for k, v in actor.state_dict().items()}
+    out = [m for m in actor.net if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        out.weight.mul_(1.5)                          # across the boundary (radius 1.005)
+    shield.check(1)
+    assert shield.rollbacks == 1 and shield.last_radius > 0.999 and "back to the last accepted" in said[0]
+    assert all(torch.equal(v, start[k]) for k, v in actor.state_dict().items())
+    assert opt.param_groups[0]["lr"] == 5e-4
+    with torch.no_grad():
+        out.weight.mul_(1.001)                        # a small step that stays inside
+    shield.check(2)
+    assert shield.rollbacks == 1 and shield.last_radius <= 0.999
+    last_weight = [k for k in start if k.endswith("weight")][-1]     # the output layer's
+    assert torch.equal(shield.safe[last_weight], out.weight)
+    with pytest.raises(BadInput, match="FIR training plant"):
+        StabilityShield(actor, opt, DDPGConfig(plant="rig", loop_radius_max=0.99), log=said.append)
