@@ -192,6 +192,9 @@ class OffPolicyConfig(CommonConfig):
     boundary out of band, where the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
     loop_check_every: int = 100
     """Updates between two shield checks (each costs ~0.5 s)."""
+    loop_shield: str = "rollback"
+    """What the shield does to a step across: "rollback" (the last accepted weights, lr halved) or
+    "project" (the largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept)."""
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -530,6 +533,8 @@ class StabilityShield:
     def __init__(self, actor: ActorMLP, opt_actor, cfg, log=None):
         from plants.registry import design_model_weights
 
+        if getattr(cfg, "loop_shield", "rollback") not in ("rollback", "project"):
+            raise BadInput(f"loop_shield must be 'rollback' or 'project', got {cfg.loop_shield!r}")
         try:
             design_model_weights(cfg.plant)
         except Exception as exc:
@@ -548,9 +553,27 @@ class StabilityShield:
         if r <= cfg.loop_radius_max:
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
             return
+        self.rollbacks += 1
+        if cfg.loop_shield == "project":
+            # the largest fraction 2^-j (j = 1..4) of the step since the last accepted weights that keeps
+            # the loop inside, else the accepted weights themselves; the learning rate is kept
+            step = {k: v.detach().clone() - self.safe[k] for k, v in self.actor.state_dict().items()}
+            frac = 0.0
+            for j in range(1, 5):
+                with torch.no_grad():
+                    self.actor.load_state_dict({k: self.safe[k] + step[k] * 0.5 ** j for k in step})
+                if linear_loop_radius(self.actor, cfg.plant)["radius"] <= cfg.loop_radius_max:
+                    frac = 0.5 ** j
+                    break
+            with torch.no_grad():
+                self.actor.load_state_dict({k: self.safe[k] + step[k] * frac for k in step})
+            self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+            if self.rollbacks <= 20 or self.rollbacks % 50 == 0:
+                self.log(f"[shield] update {updates}: loop radius {r:.4f} > {cfg.loop_radius_max}; kept "
+                         f"{frac:g} of the step (shield {self.rollbacks})")
+            return
         with torch.no_grad():
             self.actor.load_state_dict(self.safe)      # in place: the loss shares these tensors
-        self.rollbacks += 1
         if self.opt is not None:
             self.opt.state.clear()
             for g in self.opt.param_groups:

@@ -163,3 +163,29 @@ def test_the_stability_shield_takes_back_a_step_across_the_boundary():
     assert torch.equal(shield.safe[last_weight], out.weight)
     with pytest.raises(BadInput, match="FIR training plant"):
         StabilityShield(actor, opt, DDPGConfig(plant="rig", loop_radius_max=0.99), log=said.append)
+
+
+def test_the_projecting_shield_keeps_the_largest_part_of_the_step_that_stays_inside():
+    """loop_shield="project": of a step across the boundary, the largest fraction 1/2..1/16 that keeps
+    the linearised loop inside is kept (here the output layer ends between 1x and 1.5x), and the
+    learning rate is left alone."""
+    from agents.ddpg import DDPGConfig
+    from agents.mlp import load_actor
+    from agents.rl_common import StabilityShield, linear_loop_radius
+    from plants.errors import BadInput
+
+    actor, _ = load_actor("agents/policies/ddpg.pt")
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    cfg = DDPGConfig(plant="fir", loop_radius_max=0.999, loop_check_every=1, critic_warmup_updates=0,
+                     loop_shield="project")
+    shield = StabilityShield(actor, opt, cfg, log=lambda m: None)
+    out = [m for m in actor.net if isinstance(m, torch.nn.Linear)][-1]
+    w0 = out.weight.detach().clone()
+    with torch.no_grad():
+        out.weight.mul_(1.5)
+    shield.check(1)
+    ratio = float((out.weight.detach() / w0)[w0.abs() > 1e-6].mean())
+    assert 1.0 < ratio < 1.5 and linear_loop_radius(actor)["radius"] <= 0.999
+    assert opt.param_groups[0]["lr"] == 1e-3 and shield.rollbacks == 1
+    with pytest.raises(BadInput, match="loop_shield"):
+        StabilityShield(actor, opt, DDPGConfig(plant="fir", loop_radius_max=0.99, loop_shield="clip"))
