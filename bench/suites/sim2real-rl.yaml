@@ -4,12 +4,16 @@
 # shipped policies' recipe on each training plant: the LQG designed on that plant's model
 # (`bc_model`), cloned from its own closed loop on that plant, then RL on the output layer; the final
 # weights are kept (`select: final`). A row's design model is its training plant.
-#   avcbench bench sim2real-rl      (resumable; the 9 DDPG trainings are cached under OUT/checkpoints)
+# Teacher variants: `ddpg-sc@*` (the LQG with a stable compensator, option stable_compensator) and
+# `ddpg-loweffort@ode` (effort weight 1e-5, with which the 3-DOF design acts on its own model).
+#   avcbench bench sim2real-rl      (resumable; the 18 DDPG trainings are cached under OUT/checkpoints;
+#                                    about 40 min on 2 cores with --jobs 2)
 
 description: >-
   DDPG trained on `fir`, `ode` and `ode-corrected` (3 training seeds each; the recipe of the shipped
-  policies with the LQG designed on the training plant's model), evaluated on `rig` (emulated
-  experiments) under sim1, exp2, exp3 and a 55 Hz sine; 30 s scored after 5 s.
+  policies with the LQG designed on the training plant's model: the default design, `-sc` with a
+  stable compensator, `-loweffort` with effort weight 1e-5), evaluated on `rig` (emulated experiments)
+  under sim1, exp2, exp3 and a 55 Hz sine; 30 s scored after 5 s.
 
 require_all: false
 
