@@ -129,7 +129,8 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             "steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
             "best": best, "evals": evals, "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold,
             "provenance": prov_extra})
-        shipped = C.make_actor(cfg)
+        with torch.random.fork_rng(devices=[]):   # a fresh module draws init weights: keep the run's RNG
+            shipped = C.make_actor(cfg)
         use_best = cfg.select != "final" and best["state"] is not None
         shipped.load_state_dict(best["state"] if use_best else a["actor"].state_dict())
         prov = C.provenance(AGENT, cfg, wall(), steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"

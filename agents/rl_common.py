@@ -1018,7 +1018,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
 
     def write_actor() -> dict:
         state = best["state"] if (cfg.select != "final" and best["state"] is not None) else None
-        shipped = make_actor(cfg)
+        with torch.random.fork_rng(devices=[]):   # a fresh module draws init weights: keep the run's RNG
+            shipped = make_actor(cfg)
         shipped.load_state_dict(state if state is not None else actor.state_dict())
         warm = getattr(cfg, "critic_warmup_updates", 0)
         sel_upd = best.get("updates", 0) if state is not None else updates

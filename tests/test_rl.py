@@ -59,6 +59,20 @@ def test_a_seeded_run_is_repeatable(tmp_path):
     assert actor_hash(a) == actor_hash(b)
 
 
+@pytest.mark.parametrize("agent", ["ddpg", "ppo"])
+def test_periodic_checkpoints_do_not_change_the_training(agent, tmp_path):
+    """The run is a function of its seed, not of the wall clock: writing the checkpoint and the actor
+    file at every loop iteration gives the same actor as never writing them mid-run (the actor file
+    used to be built by a fresh module whose initialisation drew from the run's RNG)."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _, out_a, _ = _train(agent, tmp_path / "a", seed=3, checkpoint_every_s=0.0)
+    _, out_b, _ = _train(agent, tmp_path / "b", seed=3, checkpoint_every_s=1e9)
+    a, _ = load_actor(C.actor_file_for(out_a))
+    b, _ = load_actor(C.actor_file_for(out_b))
+    assert actor_hash(a) == actor_hash(b)
+
+
 def test_checkpoint_round_trips_and_resume_continues(tmp_path):
     from agents.ddpg import DDPGConfig, make_agent
 
