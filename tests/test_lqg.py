@@ -198,3 +198,19 @@ def test_ode_corrected_lqg_with_a_stable_compensator_reduces_every_sensor_on_the
         rms[label] = np.array(ev.results[0]["rms"]["reduction_pct"])
     assert (rms["default"] < 0).all(), rms
     assert (rms["stable"] > 50).all(), rms
+
+
+def test_a_3dof_design_that_controls_its_own_model_amplifies_the_rig():
+    """The paper's Section 5, as an emulated experiment: the LQG designed on the 3-DOF model with an
+    effort weight low enough to act (1e-5; the default 0.1 suits fir's 6x larger actuator gains)
+    removes most of its own model's 55 Hz response, and on the rig it amplifies the vibration
+    (30 s: +12.5 / -341 / -336 / -89 % RMS, leaderboard/sim2real.md)."""
+    from bench.evaluate import evaluate
+
+    opts = {"effort_weight": 1e-5}
+    own = evaluate("lqg", plant="ode", scenario="tones:55", seconds=4.0, warmup=2.0, model="ode", options=opts)
+    rig = evaluate("lqg", plant="rig", scenario="tones:55", seconds=4.0, warmup=2.0, model="ode", options=opts)
+    own_rms = np.array(own.results[0]["rms"]["reduction_pct"])
+    rig_rms = np.array(rig.results[0]["rms"]["reduction_pct"])
+    assert (own_rms > 80).all(), own_rms
+    assert (rig_rms[1:3] < -100).all() and rig_rms.mean() < 0, rig_rms
