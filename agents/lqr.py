@@ -472,7 +472,7 @@ class LQG(_LQBase):
             *real, self.hsv = cached("balred", reduce_fir_realisation, *real, opts["model_order"])
         self._design(*real, nilpotent=not self.reduced)
         qn = opts["disturbance_rms_v"] ** 2 / ar_output_variance(self.ar)
-        self.sensor_noise_design_v = sn = opts["sensor_noise_v"]
+        sn = opts["sensor_noise_v"]
         steps = STABLE_SEARCH_STEPS if opts["stable_compensator"] else 0
         for k in range(steps + 1):
             sn = opts["sensor_noise_v"] * 10 ** (k / 8)

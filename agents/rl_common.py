@@ -496,15 +496,18 @@ def exact_action_gradient(weights: np.ndarray, sensors_v: np.ndarray, gamma: flo
     return -2.0 * out
 
 
-def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0) -> dict:
+def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0, weights=None) -> dict:
     """Stability of the closed loop of the actor linearised at obs = 0 with an FIR plant's secondary
     paths: u(n) = J obs(n), obs(n) = [y(n-1), ..., y(n-50)], y(n) = sum_k G_k u(n-k) + disturbance.
     J (4, 200) is the actor's Jacobian (V/V). The loop state [y(n-1..n-50), u(n-1..n-L+1)] evolves by
     one matrix; its spectral radius < 1 is stability of the unclipped loop. Returns {"radius",
-    "frequency_hz" of the dominant pole, "gain_norm" (Frobenius norm of J)}."""
-    from plants.registry import design_model_weights
+    "frequency_hz" of the dominant pole, "gain_norm" (Frobenius norm of J)}. ``weights``: the
+    plant's taps (4, 5, L), if already at hand (else those of ``plant``)."""
+    if weights is None:
+        from plants.registry import design_model_weights
 
-    g = np.asarray(design_model_weights(plant))[:, 1:, :]            # (4 sensors, 4 actuators, L)
+        weights = design_model_weights(plant)
+    g = np.asarray(weights)[:, 1:, :]                                # (4 sensors, 4 actuators, L)
     n_lag = g.shape[2]
     was = actor.training
     actor.eval()
@@ -536,7 +539,7 @@ class StabilityShield:
         if getattr(cfg, "loop_shield", "rollback") not in ("rollback", "project"):
             raise BadInput(f"loop_shield must be 'rollback' or 'project', got {cfg.loop_shield!r}")
         try:
-            design_model_weights(cfg.plant)
+            self.weights = design_model_weights(cfg.plant)
         except Exception as exc:
             raise BadInput(f"loop_radius_max needs an FIR training plant; {cfg.plant!r}: {exc}") from None
         self.actor, self.opt, self.cfg = actor, opt_actor, cfg
@@ -545,11 +548,14 @@ class StabilityShield:
         self.rollbacks = 0
         self.last_radius = float("nan")
 
+    def _radius(self) -> float:
+        return linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights)["radius"]
+
     def check(self, updates: int) -> None:
         cfg = self.cfg
         if updates <= getattr(cfg, "critic_warmup_updates", 0) or updates % max(1, int(cfg.loop_check_every)):
             return
-        self.last_radius = r = linear_loop_radius(self.actor, cfg.plant)["radius"]
+        self.last_radius = r = self._radius()
         if r <= cfg.loop_radius_max:
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
             return
@@ -562,7 +568,7 @@ class StabilityShield:
             for j in range(1, 5):
                 with torch.no_grad():
                     self.actor.load_state_dict({k: self.safe[k] + step[k] * 0.5 ** j for k in step})
-                if linear_loop_radius(self.actor, cfg.plant)["radius"] <= cfg.loop_radius_max:
+                if self._radius() <= cfg.loop_radius_max:
                     frac = 0.5 ** j
                     break
             with torch.no_grad():
