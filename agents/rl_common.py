@@ -50,6 +50,10 @@ class CommonConfig:
     """Exciter during training (the paper: 50-60 Hz narrow-band noise)."""
     random_tones: int = 0
     """Extra random in-band sines per env row (0 = the paper's noise only)."""
+    train_sensor_noise_v: float = 0.0
+    """RMS (V) of white measurement noise on the training env's sensors (observation and reward; 0 =
+    none, the paper's FIR simulation). Feedback passes it on at every frequency, so a loop that drifts
+    towards instability out of the 50-60 Hz band costs reward there (see the policies README)."""
     num_envs: int = 64
     """Plants stepped together (rows of the batched env)."""
     episode_steps: int = 2_000
@@ -220,7 +224,8 @@ def make_train_env(cfg: CommonConfig):
     from plants.envs import make_env
 
     return make_env(cfg.plant, batch_size=cfg.num_envs, scenario=cfg.scenario, seed=cfg.seed,
-                    max_steps=cfg.episode_steps, random_tones=cfg.random_tones)
+                    max_steps=cfg.episode_steps, random_tones=cfg.random_tones,
+                    sensor_noise_v=cfg.train_sensor_noise_v)
 
 
 def auto_reward_scale(cfg: CommonConfig, n_steps: int = 3000) -> float:
@@ -850,7 +855,8 @@ class Curve:
             ax0b.set_ylabel("episode return (V^2, unscaled)", color="C1")
         ax[0].set_xlabel("plant-steps (millions)")
         ax[0].set_ylabel("mean reward per step (scaled)")
-        ax[0].legend(fontsize=8)
+        if tr:
+            ax[0].legend(fontsize=8)
         ax[0].set_title("learning curve (training exciter)")
         ev = [r for r in self.rows if r["sim1_worst_psd_pct"] != ""]
         if ev:

@@ -51,7 +51,7 @@ _CHUNK = 1024  # exciter samples generated per row at a time
 _GEN_ROWS = 64  # exciter rows generated together
 RING_SLACK = 128  # observation ring: steps between two fresh buffers (see ``VibrationEnv._obs_push``)
 
-_OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype"}
+_OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype", "sensor_noise_v"}
 
 
 def _kernels():
@@ -216,13 +216,16 @@ class VibrationEnv(EnvBase):
         max_steps: episode length in steps (samples at 1 kHz); truncation.
         random_tones: K extra random in-band sines per row (0: the scenario only, as the paper).
         tone_amp_v: (lo, hi) V amplitude range of the random tones.
+        sensor_noise_v: RMS (V) of white measurement noise added to what the agent sees and is
+            rewarded on (0: none, the default). It never enters the plant; through a feedback loop it
+            does, so a lightly damped loop pole anywhere in 0-500 Hz shows in the reward.
     """
 
     batch_locked = True
 
     def __init__(self, plant: str = "fir", batch_size: int = 1, scenario: str = "noise", seed: int = 0,
                  max_steps: int = PAPER_EPISODE_STEPS, random_tones: int = 0, tone_amp_v=(0.05, 0.4),
-                 dtype=torch.float32):
+                 dtype=torch.float32, sensor_noise_v: float = 0.0):
         from plants.registry import make_plant, parse_plant_name
         from plants.scenarios import make_scenario
 
@@ -232,6 +235,9 @@ class VibrationEnv(EnvBase):
             raise BadInput(f"max_steps must be >= 1, got {max_steps}")
         if int(random_tones) < 0:
             raise BadInput(f"random_tones must be >= 0, got {random_tones}")
+        if not (np.isfinite(sensor_noise_v) and sensor_noise_v >= 0):
+            raise BadInput(f"sensor_noise_v must be a finite RMS >= 0 V, got {sensor_noise_v}")
+        self.sensor_noise_v = float(sensor_noise_v)
         b = int(batch_size)
         super().__init__(batch_size=torch.Size([b]), device="cpu")
         # mutable per-step state lives in a plain namespace: EnvBase.__setattr__ is slow
@@ -404,6 +410,8 @@ class VibrationEnv(EnvBase):
             raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
         drive_t[0] = self._exc.next()
         y = self._plant_step(drive_t.T)
+        if self.sensor_noise_v:
+            y = y + self._noise_rng.standard_normal(y.shape, dtype=y.dtype) * y.dtype.type(self.sensor_noise_v)
         col = self._obs_slot()
         reward = np.empty((self._b, 1), dtype=y.dtype)
         push_reward(y, self._s.ring, col, reward)       # lag 0 of the observation, and the reward
@@ -444,6 +452,7 @@ class VibrationEnv(EnvBase):
         seed = 0 if seed is None else int(seed)
         self._seed = seed
         self._rng = np.random.default_rng([seed, 0xE27])
+        self._noise_rng = np.random.default_rng([seed, 0x5E5])   # its own stream: noise leaves the exciter unchanged
         self.plant.manual_seed(seed)
         # a fresh episode everywhere: new exciter realisations (and members for perturbed:TIER)
         if hasattr(self, "_exc"):
@@ -459,7 +468,8 @@ def make_env(plant: str = "fir", batch_size: int = 1, scenario: str = "noise", s
              **options) -> VibrationEnv:
     """The batched TorchRL environment (contract entry point). Options: ``max_steps`` (episode
     length, default 1e5), ``random_tones`` (K extra random in-band sines per row), ``tone_amp_v``
-    ((lo, hi) V), ``dtype`` (torch dtype, default float32). Unknown options raise ``BadInput``."""
+    ((lo, hi) V), ``dtype`` (torch dtype, default float32), ``sensor_noise_v`` (white measurement noise,
+    RMS V, default 0). Unknown options raise ``BadInput``."""
     unknown = set(options) - _OPTIONS
     if unknown:
         raise BadInput(f"make_env: unknown option(s) {', '.join(sorted(unknown))}; accepted: {', '.join(sorted(_OPTIONS))}")

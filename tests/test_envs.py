@@ -286,3 +286,24 @@ def test_exciter_made_in_row_blocks_equals_all_rows_at_once(monkeypatch):
     assert envs._GEN_ROWS < 150
     (x_blk, o_blk), (x_all, o_all) = first_steps(envs._GEN_ROWS), first_steps(10_000)
     assert np.array_equal(x_blk, x_all) and torch.equal(o_blk, o_all)
+
+
+def test_sensor_noise_is_measurement_noise_seen_and_rewarded_but_not_in_the_plant():
+    """With zero drives the plant's vibration is the same with and without measurement noise; the
+    agent sees vibration + white noise of the requested RMS, and is rewarded on what it sees."""
+    quiet = make_env("fir", batch_size=64, scenario="noise", seed=3, dtype=torch.float64)
+    noisy = make_env("fir", batch_size=64, scenario="noise", seed=3, dtype=torch.float64, sensor_noise_v=0.01)
+    tq, tn = quiet.reset(), noisy.reset()
+    diffs = []
+    for _ in range(300):
+        tq["action"] = tn["action"] = torch.zeros(64, 4, dtype=torch.float64)
+        oq, tq = quiet.step_and_maybe_reset(tq)
+        on, tn = noisy.step_and_maybe_reset(tn)
+        y = on["next", "observation"][:, :4]
+        assert torch.allclose(on["next", "reward"][:, 0], -(y ** 2).sum(1))
+        diffs.append(y - oq["next", "observation"][:, :4])
+    d = torch.stack(diffs)
+    assert abs(float(d.std()) - 0.01) < 0.0005                     # 76,800 draws: the RMS asked for
+    assert abs(float(d[1:].flatten(1).mul(d[:-1].flatten(1)).mean()) / 1e-4) < 0.02   # white: no lag-1 correlation
+    with pytest.raises(BadInput, match="sensor_noise_v"):
+        make_env("fir", batch_size=2, sensor_noise_v=-0.1)
