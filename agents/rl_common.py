@@ -512,12 +512,22 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
         from plants.registry import design_model_weights
 
         weights = design_model_weights(plant)
-    g = np.asarray(weights)[:, 1:, :]                                # (4 sensors, 4 actuators, L)
-    n_lag = g.shape[2]
     was = actor.training
     actor.eval()
     jac = torch.autograd.functional.jacobian(lambda o: actor(o), torch.zeros(OBS_DIM)).detach().numpy().astype(np.float64)
     actor.train(was)
+    ev = np.linalg.eigvals(linear_loop_matrix(jac, weights))
+    i = int(np.argmax(np.abs(ev)))
+    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
+            "gain_norm": float(np.linalg.norm(jac))}
+
+
+def linear_loop_matrix(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The one-step matrix of the loop u(n) = J obs(n), obs(n) = [y(n-1), ..., y(n-50)], with the FIR
+    secondary paths of ``weights`` (4, 5, L) V/V; ``jac`` (4, 200) V/V. State [y(n-1..n-50),
+    u(n-1..n-L+1)]; its eigenvalues are the loop's poles."""
+    g = np.asarray(weights)[:, 1:, :]                                # (4 sensors, 4 actuators, L)
+    n_lag = g.shape[2]
     ny, nu = OBS_DIM, N_ACT * (n_lag - 1)
     m = np.zeros((ny + nu, ny + nu))
     # y(n) = G_0 J Y + sum_{k>=1} G_k u(n-k); Y' = [y(n), Y[:-4]]; U' = [J Y, U[:-4]]
@@ -528,10 +538,7 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
     if nu:
         m[ny:ny + 4, :ny] = jac
         m[ny + 4:, ny:ny + nu - 4] = np.eye(nu - 4)
-    ev = np.linalg.eigvals(m)
-    i = int(np.argmax(np.abs(ev)))
-    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
-            "gain_norm": float(np.linalg.norm(jac))}
+    return m
 
 
 class StabilityShield:

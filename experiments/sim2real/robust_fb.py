@@ -30,26 +30,17 @@ import numpy as np
 import torch
 
 from agents.mlp import ActorMLP
-from agents.rl_common import embed_linear_map, linear_loop_radius, quick_eval
+from agents.rl_common import embed_linear_map, linear_loop_matrix, linear_loop_radius, quick_eval
 from plants.registry import design_model_weights
 
 torch.set_num_threads(1)
 FS_HZ = 1000.0
 
 
-def loop_radius(k_taps: np.ndarray, g: np.ndarray) -> float:
-    """Spectral radius of the loop u(n) = sum_k K_k y(n-k) with FIR secondary paths g (4, 4, L)."""
-    taps = g.shape[2]
+def loop_radius(k_taps: np.ndarray, weights: np.ndarray) -> float:
+    """Spectral radius of the loop u(n) = sum_k K_k y(n-k) with the FIR plant ``weights`` (4, 5, L)."""
     jac = np.transpose(k_taps, (1, 0, 2)).reshape(4, 200)          # J[a, 4(k-1)+s]
-    ny, nu = 200, 4 * (taps - 1)
-    m = np.zeros((ny + nu, ny + nu))
-    m[:4, :ny] = g[:, :, 0] @ jac
-    for k in range(1, taps):
-        m[:4, ny + 4 * (k - 1): ny + 4 * k] = g[:, :, k]
-    m[4:ny, :ny - 4] = np.eye(ny - 4)
-    m[ny:ny + 4, :ny] = jac
-    m[ny + 4:, ny:ny + nu - 4] = np.eye(nu - 4)
-    return float(np.abs(np.linalg.eigvals(m)).max())
+    return float(np.abs(np.linalg.eigvals(linear_loop_matrix(jac, weights))).max())
 
 
 def design(w_in=0.39, w_out=1.0, w_lo=50.0, w_hi=60.0, additive=False, rho=0.05, mu=100.0,
@@ -73,11 +64,11 @@ def design(w_in=0.39, w_out=1.0, w_lo=50.0, w_hi=60.0, additive=False, rho=0.05,
     k = torch.zeros(50, 4, 4, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([k], lr=lr)
     eye = torch.eye(4, dtype=torch.complex128)
-    g_np = w.numpy()[:, 1:, :]
+    w_np = w.numpy()
     safe = k.detach().clone()
     for it in range(iters):
         if it % 10 == 0:
-            r = loop_radius(k.detach().numpy(), g_np)
+            r = loop_radius(k.detach().numpy(), w_np)
             if r >= r_max:
                 with torch.no_grad():
                     k.copy_(safe)
@@ -101,7 +92,7 @@ def design(w_in=0.39, w_out=1.0, w_lo=50.0, w_hi=60.0, additive=False, rho=0.05,
     with torch.no_grad():
         log(f"  band reduction on fir {np.round(100 * (1 - ((yb.abs() ** 2).sum(0) / unc).sqrt()).numpy(), 1).tolist()} %, "
             f"max W*sigma {(sv * wf).max().item():.3f} at {f[(sv * wf).argmax()].item():.1f} Hz")
-    return safe.numpy() if loop_radius(k.detach().numpy(), g_np) >= r_max else k.detach().numpy()
+    return safe.numpy() if loop_radius(k.detach().numpy(), w_np) >= r_max else k.detach().numpy()
 
 
 def to_actor(k_taps: np.ndarray) -> ActorMLP:
