@@ -139,6 +139,9 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
         curve.write(out.with_suffix(""))
         return prov
 
+    # the stability shield acts on the mean network; PPO's one optimizer also moves the critic, so a
+    # rollback leaves the learning rates alone
+    shield = C.StabilityShield(a["actor"], None, cfg, log) if cfg.loop_radius_max else None
     try:
         while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
             # --- collect a rollout with the stochastic policy ---
@@ -174,6 +177,8 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
                     torch.nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip)
                     opt.step()
                     updates += 1
+                    if shield is not None:
+                        shield.check(updates)
             ret = col.pop_returns()
             bar.update(b * t_roll, steps, updates, ret)
             curve.add(plant_steps=steps, wall_s=round(wall(), 2), episode_return=("" if ret is None else ret),
@@ -182,6 +187,8 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             if steps >= next_eval:
                 next_eval += cfg.eval_every_steps
                 ev = C.quick_eval(a["actor"], cfg.eval_plant, "sim1", cfg.eval_seconds)
+                if cfg.eval_plant == "fir":
+                    ev["loop"] = C.linear_loop_radius(a["actor"])
                 evals.append((steps, ev))
                 curve.add(plant_steps=steps, wall_s=round(wall(), 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
                           sim1_worst_rms_pct=ev["worst_rms_pct"])
@@ -192,7 +199,9 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
                     best = {"score": score, "state": {k: v.clone() for k, v in a["actor"].state_dict().items()},
                             "eval": ev, "steps": steps}
                 bar.bar.write(f"[ppo] {steps / 1e6:.2f} M steps: sim1 RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
-                              f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %", file=sys.stderr)
+                              f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %" + ("" if "loop" not in ev else
+                              f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz"),
+                              file=sys.stderr)
             if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
                 finish()
                 last_ckpt = time.perf_counter()

@@ -54,6 +54,18 @@ class CommonConfig:
     """RMS (V) of white measurement noise on the training env's sensors (observation and reward; 0 =
     none, the paper's FIR simulation). Feedback passes it on at every frequency, so a loop that drifts
     towards instability out of the 50-60 Hz band costs reward there (see the policies README)."""
+    loop_radius_max: float = 0.0
+    """Stability shield (0 = off): every ``loop_check_every`` updates (after the critic warm-up of the
+    off-policy agents), the actor's loop linearised on the training plant's FIR model
+    (``linear_loop_radius``) must have a spectral radius <= this; otherwise the step is undone (see
+    ``loop_shield``). Pure DDPG's collapse is a step across the stability boundary out of band, where
+    the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
+    loop_check_every: int = 100
+    """Updates between two shield checks (each costs ~0.5 s)."""
+    loop_shield: str = "rollback"
+    """What the shield does to a step across: "rollback" (the last accepted weights; the actor's Adam
+    state cleared and its lr halved, for agents with an actor optimizer of their own) or "project" (the
+    largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept)."""
     num_envs: int = 64
     """Plants stepped together (rows of the batched env)."""
     episode_steps: int = 2_000
@@ -188,17 +200,6 @@ class OffPolicyConfig(CommonConfig):
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
     explore_white_v: float = 0.002
     """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
-    loop_radius_max: float = 0.0
-    """Stability shield (0 = off): every ``loop_check_every`` updates after the critic warm-up, the
-    actor's loop linearised on the training plant's FIR model (``linear_loop_radius``) must have a
-    spectral radius <= this; otherwise the actor goes back to its last accepted weights, its Adam state
-    is cleared and its learning rate halved. Pure DDPG's collapse is a step across the stability
-    boundary out of band, where the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
-    loop_check_every: int = 100
-    """Updates between two shield checks (each costs ~0.5 s)."""
-    loop_shield: str = "rollback"
-    """What the shield does to a step across: "rollback" (the last accepted weights, lr halved) or
-    "project" (the largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept)."""
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -564,9 +565,15 @@ class StabilityShield:
         return linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights)["radius"]
 
     def check(self, updates: int) -> None:
+        """Enforce the bound if ``updates`` is a check point (every ``loop_check_every``, after the warm-up)."""
         cfg = self.cfg
         if updates <= getattr(cfg, "critic_warmup_updates", 0) or updates % max(1, int(cfg.loop_check_every)):
             return
+        self.enforce(updates)
+
+    def enforce(self, updates: int) -> None:
+        """Check the loop now; accept the weights, or undo the step since the last accepted ones."""
+        cfg = self.cfg
         self.last_radius = r = self._radius()
         if r <= cfg.loop_radius_max:
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}

@@ -224,3 +224,25 @@ def test_robust_policies_were_trained_with_domain_randomisation_from_the_robust_
     prov = meta["provenance"]
     assert prov["plant"].startswith("perturbed:") and prov["config"]["select_plant"].startswith("perturbed:")
     assert prov["bc"]["teacher"] == "lqg" and prov["bc"]["teacher_options"]["sensor_noise_v"] > 1e-3
+
+
+def test_ppo_stability_shield_holds_the_actor_inside_the_bound(tmp_path):
+    """PPO with loop_radius_max below its starting loop's radius, checked after each rollout's 8
+    updates: every step is undone (project keeps no fraction of it), so the actor file holds the
+    initial weights; the same run without the shield moves the actor. The periodic evaluation logs
+    the linearised loop (eval_plant fir)."""
+    from agents.mlp import actor_hash
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _, out_free, cfg = _train("ppo", tmp_path / "a", select="final")
+    _, out_held, _ = _train("ppo", tmp_path / "b", select="final", loop_radius_max=0.5, loop_check_every=8,
+                            loop_shield="project")
+    torch.manual_seed(0)
+    start = actor_hash(C.make_actor(cfg))
+    held, _ = load_actor(C.actor_file_for(out_held))
+    free, _ = load_actor(C.actor_file_for(out_free))
+    assert C.linear_loop_radius(C.make_actor(cfg))["radius"] > 0.5     # the bound is below the start
+    assert actor_hash(held) == start and actor_hash(free) != start
+    evals = C.load_checkpoint(out_held, "ppo")["extra"]["evals"]
+    assert evals and all(0.5 < ev["loop"]["radius"] < 1 for _, ev in evals)
