@@ -1,0 +1,32 @@
+# Issue 5 / 8: pure RL (no teacher) on `fir`, and what its policies do on the rig emulator. PPO with
+# its defaults from the near-zero actor, 2,000,000 plant-steps per seed, 3 training seeds. The actor
+# file keeps the best periodic sim1 evaluation (`select: sim1-worst-psd`, PPO's default: the best worst
+# PSD-peak reduction among evaluations that lower every sensor's RMS, exciter seeds 1000+, never the
+# evaluation seed 0): model selection on the test tones, reported as such. The selection rule is the
+# one the exploratory runs used (agents/policies/README.md, "Pure PPO"), fixed before this suite ran.
+#   avcbench bench pure-rl       (resumable; about 25 min on 2 cores with --jobs 2)
+description: >-
+  Pure RL on `fir`: PPO from the near-zero actor (no teacher; PPO's defaults), 2,000,000 plant-steps x 3
+  training seeds, the best periodic sim1 evaluation kept (model selection, exciter seeds 1000+);
+  scored on `fir` (simulation) and on `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz
+  sine, 30 s after 5 s.
+
+require_all: false
+
+evaluation: {seconds: 30, warmup: 5, model: fir}
+
+define:
+  ppo@fir: {train: {agent: ppo, plant: fir, steps: 2000000, seeds: [0, 1, 2],
+            set: {threads: 1, eval_every_steps: 50000}}}
+
+grids:
+  - controllers: [none, ppo@fir]
+    plants: [fir, rig]
+    scenarios: [sim1, exp2, exp3, "tones:55"]
+    seeds: [0]
+
+leaderboard:
+  title: "Pure RL (PPO, no teacher) on fir and on the rig emulator (suite pure-rl)"
+  page: pure-rl.md
+  results: pure-rl.json
+  figures: figures
