@@ -34,6 +34,7 @@ from torch import nn
 
 from agents.mlp import HISTORY, OBS_DIM, ActorMLP
 from plants.errors import BadInput
+from plants.machine import machine_info
 
 N_ACT = 4
 CKPT_FORMAT = "avcbench-train-ckpt-v1"
@@ -966,7 +967,7 @@ def provenance(agent: str, cfg, wall_s: float, plant_steps: int, command: str | 
     return {"agent": agent, "command": command or " ".join(["avcbench"] + sys.argv[1:]), "seed": int(cfg.seed),
             "plant": cfg.plant, "scenario": cfg.scenario, "wall_time_s": round(float(wall_s), 1),
             "plant_steps": int(plant_steps), "torch": str(torch.__version__), "python": platform.python_version(),
-            "threads": int(cfg.threads), "config": dataclasses.asdict(cfg), **more}
+            "threads": int(cfg.threads), "machine": machine_info(), "config": dataclasses.asdict(cfg), **more}
 
 
 def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], out: str | Path,

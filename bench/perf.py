@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from plants.machine import machine_info
+
 PLANT_BATCHES = (1, 64, 1024, 8192)
 ENV_BATCHES = (1, 64, 1024)
 RIG_BATCHES = (1, 64, 1024)
@@ -321,7 +323,7 @@ def machine() -> dict:
     """What the figures were measured on."""
     import platform
 
-    info = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+    info = {**machine_info(), "python": platform.python_version(), "numpy": np.__version__,
             "openblas_num_threads_env": os.environ.get("OPENBLAS_NUM_THREADS")}
     try:
         info["loadavg_1min"] = os.getloadavg()[0]

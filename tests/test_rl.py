@@ -46,6 +46,8 @@ def test_each_agent_trains_end_to_end_and_its_loss_moves(agent, tmp_path):
     assert len(crit) >= 2 and len(set(np.round(crit, 9))) > 1
     _, meta = load_actor(C.actor_file_for(out))
     assert meta["agent"] == agent and meta["provenance"]["seed"] == 0
+    from plants.machine import machine_info
+    assert meta["provenance"]["machine"] == machine_info()  # trainings are bit-reproducible per CPU only
     assert out.with_suffix(".curve.csv").is_file() and out.with_suffix(".curve.png").is_file()
 
 

@@ -4,7 +4,7 @@
 # PSD-peak reduction among evaluations that lower every sensor's RMS, exciter seeds 1000+, never the
 # evaluation seed 0): model selection on the test tones, reported as such. The selection rule is the
 # one the exploratory runs used (agents/policies/README.md, "Pure PPO"), fixed before this suite ran.
-#   avcbench bench pure-rl       (resumable; about 25 min on 2 cores with --jobs 2)
+#   avcbench bench pure-rl       (resumable; 9 min with --jobs 2 on the 2-core Intel Xeon VM of session 7)
 description: >-
   Pure RL on `fir`: PPO from the near-zero actor (no teacher; PPO's defaults), 2,000,000 plant-steps x 3
   training seeds, the best periodic sim1 evaluation kept (model selection, exciter seeds 1000+);
