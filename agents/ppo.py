@@ -121,7 +121,7 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     bar = C.Progress(cfg.total_steps, steps, disable=not progress, desc=AGENT)
     t0 = time.perf_counter()
     last_ckpt = t0
-    next_eval = steps + cfg.eval_every_steps if cfg.eval_every_steps else math.inf
+    next_eval = C.next_multiple(steps, cfg.eval_every_steps)
     wall = lambda: wall_before + time.perf_counter() - t0  # noqa: E731
 
     def finish() -> dict:
@@ -185,7 +185,7 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
                       mean_reward_scaled=float(data.get(("next", "reward")).mean()),
                       loss_actor=float(ltd["loss_objective"].detach()), loss_critic=float(ltd["loss_critic"].detach()))
             if steps >= next_eval:
-                next_eval += cfg.eval_every_steps
+                next_eval = C.next_multiple(steps, cfg.eval_every_steps)
                 ev = C.quick_eval(a["actor"], cfg.eval_plant, "sim1", cfg.eval_seconds)
                 if cfg.eval_plant == "fir":
                     ev["loop"] = C.linear_loop_radius(a["actor"])

@@ -215,6 +215,14 @@ def config_from_dict(cls, data: dict, where: str = "config"):
     return cls(**data)
 
 
+def next_multiple(steps: int, every: int) -> float:
+    """The first multiple of ``every`` above ``steps`` (plant-steps); inf when ``every`` is 0.
+
+    Periodic work (evaluation, curve rows) falls due at the first step count >= k * every, so a
+    resumed run keeps the schedule of an uninterrupted one."""
+    return (int(steps) // int(every) + 1) * int(every) if every else math.inf
+
+
 def seed_everything(seed: int, threads: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -1022,8 +1030,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     bar = Progress(cfg.total_steps, steps, disable=not progress, desc=agent)
     t0 = time.perf_counter()
     last_ckpt = t0
-    next_curve = steps + cfg.curve_every_steps
-    next_eval = steps + cfg.eval_every_steps if cfg.eval_every_steps else math.inf
+    next_curve = next_multiple(steps, cfg.curve_every_steps)
+    next_eval = next_multiple(steps, cfg.eval_every_steps)
     losses: dict = {}
     rr = None
     if rerun:
@@ -1094,7 +1102,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
             ret = col.pop_returns()
             bar.update(b, steps, updates, ret)
             if steps >= next_curve:
-                next_curve += cfg.curve_every_steps
+                next_curve = next_multiple(steps, cfg.curve_every_steps)
                 curve.add(plant_steps=steps, wall_s=round(wall(), 2), episode_return=("" if ret is None else ret),
                           mean_reward_scaled=float(np.mean(recent)), loss_actor=losses.get("actor", ""),
                           loss_critic=losses.get("critic", ""))
@@ -1103,7 +1111,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                     rr.set_time("plant_steps", sequence=steps)
                     rr.log("train/mean_reward_scaled", rr.Scalars(curve.rows[-1]["mean_reward_scaled"]))
             if steps >= next_eval:
-                next_eval += cfg.eval_every_steps
+                next_eval = next_multiple(steps, cfg.eval_every_steps)
                 actor.eval()
                 ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
                 if cfg.eval_plant == "fir":

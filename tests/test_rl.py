@@ -92,6 +92,25 @@ def test_checkpoint_round_trips_and_resume_continues(tmp_path):
     assert res2["plant_steps"] >= 1200
 
 
+@pytest.mark.parametrize("agent", ["ddpg", "ppo"])
+def test_a_resumed_run_keeps_the_evaluation_schedule_of_an_uninterrupted_one(agent, tmp_path):
+    """Evaluations fall due at the first step count >= k * eval_every_steps, resumed or not (the
+    trajectory itself is not bit-identical after a resume: the env restarts with a new episode)."""
+    import importlib
+
+    mod = importlib.import_module(f"agents.{agent}")
+    (tmp_path / "whole").mkdir()
+    (tmp_path / "parts").mkdir()
+    _, whole, _ = _train(agent, tmp_path / "whole", total_steps=1200)
+    _, parts, cfg = _train(agent, tmp_path / "parts", total_steps=560)
+    first = [s for s, _ in C.load_checkpoint(parts, agent)["extra"]["evals"]]
+    mod.train(type(cfg)(**{**C.load_checkpoint(parts, agent)["config"], "total_steps": 1200}), parts, resume=True,
+              progress=False)
+    sched = lambda out: [s for s, _ in C.load_checkpoint(out, agent)["extra"]["evals"]]  # noqa: E731
+    assert len(first) == 1 and first[0] >= 400
+    assert sched(parts) == sched(whole) and len(sched(whole)) == 3, (sched(parts), sched(whole))
+
+
 def test_actions_never_leave_two_volts():
     actor = C.make_actor(C.CommonConfig())
     with torch.no_grad():
