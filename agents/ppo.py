@@ -52,6 +52,9 @@ class PPOConfig(C.CommonConfig):
     """Weight of the critic loss."""
     grad_clip: float = 1.0
     """Gradient-norm clip."""
+    anneal_lr: bool = False
+    """Anneal every learning rate linearly to 0 over ``total_steps``, per rollout (CleanRL's and
+    TorchRL's sota PPO do; off by default, as the shipped ppo policy was trained)."""
 
 
 def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
@@ -161,6 +164,10 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             if cfg.effort_weight:
                 r_v2 = r_v2 - cfg.effort_weight * data.get("action").pow(2).sum(-1, keepdim=True)
             data.set(("next", "reward"), r_v2 * scale)
+            if cfg.anneal_lr:   # the fraction left before this rollout's steps, as CleanRL's PPO
+                left = max(0.0, 1.0 - steps / cfg.total_steps)
+                for group, base in zip(opt.param_groups, (cfg.lr, cfg.lr_actor or cfg.lr)):
+                    group["lr"] = base * left
             steps += b * t_roll
             # --- the algorithm: GAE advantages, then clipped-ratio epochs over minibatches ---
             with torch.no_grad():

@@ -111,6 +111,17 @@ def test_a_resumed_run_keeps_the_evaluation_schedule_of_an_uninterrupted_one(age
     assert sched(parts) == sched(whole) and len(sched(whole)) == 3, (sched(parts), sched(whole))
 
 
+def test_ppo_anneal_lr_lowers_every_learning_rate_linearly_to_zero(tmp_path):
+    """anneal_lr (CleanRL's schedule): before each rollout's updates, lr = base * (1 - steps / total);
+    tiny PPO: 8 rows x 20 steps = 160 per rollout, 800 steps, so the last rollout starts at 640."""
+    _, out, cfg = _train("ppo", tmp_path, anneal_lr=True, lr=1e-3, lr_actor=2e-4)
+    groups = C.load_checkpoint(out, "ppo")["state"]["opt"]["param_groups"]
+    assert [g["lr"] for g in groups] == pytest.approx([1e-3 * (1 - 640 / 800), 2e-4 * (1 - 640 / 800)], rel=1e-12)
+    (tmp_path / "constant").mkdir()
+    _, out2, _ = _train("ppo", tmp_path / "constant", lr=1e-3, lr_actor=2e-4)
+    assert [g["lr"] for g in C.load_checkpoint(out2, "ppo")["state"]["opt"]["param_groups"]] == [1e-3, 2e-4]
+
+
 def test_actions_never_leave_two_volts():
     actor = C.make_actor(C.CommonConfig())
     with torch.no_grad():
