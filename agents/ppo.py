@@ -145,6 +145,7 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     # the stability shield acts on the mean network; PPO's one optimizer also moves the critic, so a
     # rollback leaves the learning rates alone
     shield = C.StabilityShield(a["actor"], None, cfg, log) if cfg.loop_radius_max else None
+    shield_rng = torch.Generator().manual_seed(cfg.seed)   # its own stream: the run's RNG is not touched
     try:
         while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
             # --- collect a rollout with the stochastic policy ---
@@ -173,6 +174,9 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             with torch.no_grad():
                 a["adv"](data)
             flat = data.reshape(-1)
+            if shield is not None and cfg.loop_linearise_at == "visited":
+                pick = torch.randperm(flat.shape[0], generator=shield_rng)[:256]
+                shield.obs = flat.get("observation")[pick]
             for _ in range(cfg.epochs):
                 perm = torch.randperm(flat.shape[0])
                 for i in range(0, flat.shape[0], cfg.minibatch):

@@ -67,6 +67,10 @@ class CommonConfig:
     """What the shield does to a step across: "rollback" (the last accepted weights; the actor's Adam
     state cleared and its lr halved, for agents with an actor optimizer of their own) or "project" (the
     largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept)."""
+    loop_linearise_at: str = "zero"
+    """Where the shield linearises the actor: "zero" (obs = 0: the small-signal loop) or "visited" (the
+    mean Jacobian over 256 observations of the latest rollout: the loop around the operating point the
+    exciter holds, where a tanh actor's gain is lower; PPO only)."""
     num_envs: int = 64
     """Plants stepped together (rows of the batched env)."""
     episode_steps: int = 2_000
@@ -511,20 +515,29 @@ def exact_action_gradient(weights: np.ndarray, sensors_v: np.ndarray, gamma: flo
     return -2.0 * out
 
 
-def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0, weights=None) -> dict:
+def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0, weights=None,
+                       obs=None) -> dict:
     """Stability of the closed loop of the actor linearised at obs = 0 with an FIR plant's secondary
     paths: u(n) = J obs(n), obs(n) = [y(n-1), ..., y(n-50)], y(n) = sum_k G_k u(n-k) + disturbance.
     J (4, 200) is the actor's Jacobian (V/V). The loop state [y(n-1..n-50), u(n-1..n-L+1)] evolves by
     one matrix; its spectral radius < 1 is stability of the unclipped loop. Returns {"radius",
     "frequency_hz" of the dominant pole, "gain_norm" (Frobenius norm of J)}. ``weights``: the
-    plant's taps (4, 5, L), if already at hand (else those of ``plant``)."""
+    plant's taps (4, 5, L), if already at hand (else those of ``plant``). ``obs`` (N, 200) V: use the
+    mean of the Jacobians at these observations instead of the one at 0 (the loop around an operating
+    point)."""
     if weights is None:
         from plants.registry import design_model_weights
 
         weights = design_model_weights(plant)
     was = actor.training
     actor.eval()
-    jac = torch.autograd.functional.jacobian(lambda o: actor(o), torch.zeros(OBS_DIM)).detach().numpy().astype(np.float64)
+    if obs is None:
+        jac = torch.autograd.functional.jacobian(lambda o: actor(o), torch.zeros(OBS_DIM))
+    else:
+        x = torch.as_tensor(obs, dtype=torch.float32).reshape(-1, OBS_DIM)
+        # d/dx_i of the batch mean is J(x_i) / N: summed over i, the mean Jacobian
+        jac = torch.autograd.functional.jacobian(lambda o: actor(o).mean(0), x).sum(1)
+    jac = jac.detach().numpy().astype(np.float64)
     actor.train(was)
     ev = np.linalg.eigvals(linear_loop_matrix(jac, weights))
     i = int(np.argmax(np.abs(ev)))
@@ -564,14 +577,18 @@ class StabilityShield:
             self.weights = design_model_weights(cfg.plant)
         except Exception as exc:
             raise BadInput(f"loop_radius_max needs an FIR training plant; {cfg.plant!r}: {exc}") from None
+        if getattr(cfg, "loop_linearise_at", "zero") not in ("zero", "visited"):
+            raise BadInput(f"loop_linearise_at must be 'zero' or 'visited', got {cfg.loop_linearise_at!r}")
         self.actor, self.opt, self.cfg = actor, opt_actor, cfg
+        self.obs = None   # "visited": the caller sets the observations (N, 200) to linearise at
         self.log = log or (lambda m: print(m, file=sys.stderr))
         self.safe = {k: v.detach().clone() for k, v in actor.state_dict().items()}
         self.rollbacks = 0
         self.last_radius = float("nan")
 
     def _radius(self) -> float:
-        return linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights)["radius"]
+        at = self.obs if getattr(self.cfg, "loop_linearise_at", "zero") == "visited" else None
+        return linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights, obs=at)["radius"]
 
     def check(self, updates: int) -> None:
         """Enforce the bound if ``updates`` is a check point (every ``loop_check_every``, after the warm-up)."""
@@ -1069,6 +1086,9 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         curve.write(out.with_suffix(""))
         return prov
 
+    if getattr(cfg, "loop_linearise_at", "zero") != "zero":
+        raise BadInput(f"loop_linearise_at={cfg.loop_linearise_at!r} is PPO's (its rollouts hold the current "
+                       f"loop's observations); {agent} linearises at 'zero'")
     shield = StabilityShield(actor, parts["modules"].get("opt_actor"), cfg, log) \
         if getattr(cfg, "loop_radius_max", 0.0) else None
     recent: list = []

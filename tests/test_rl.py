@@ -258,6 +258,52 @@ def test_robust_policies_were_trained_with_domain_randomisation_from_the_robust_
     assert prov["bc"]["teacher"] == "lqg" and prov["bc"]["teacher_options"]["sensor_noise_v"] > 1e-3
 
 
+def test_the_loop_linearised_at_visited_observations_uses_the_mean_jacobian_there():
+    """linear_loop_radius(obs=X) linearises with mean_i J(x_i): checked against central differences of
+    the actor at each x_i; at X = 0 it is the obs = 0 loop; and a tanh actor driven into saturation has
+    a smaller gain there than at 0 (why the obs = 0 bound is conservative for it)."""
+    from plants.registry import design_model_weights
+
+    torch.manual_seed(1)
+    actor = C.make_actor(C.CommonConfig())
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.normal_(0, 0.3)
+    w = design_model_weights("fir")
+    x = torch.randn(6, 200, dtype=torch.float32) * 0.05
+    eps = 1e-3
+    fd = np.zeros((4, 200))
+    with torch.no_grad():
+        for j in range(200):
+            e = torch.zeros(200)
+            e[j] = eps
+            fd[:, j] = ((actor(x + e) - actor(x - e)) / (2 * eps)).mean(0).double().numpy()
+    m = C.linear_loop_matrix(fd, w)
+    want = float(np.max(np.abs(np.linalg.eigvals(m))))
+    got = C.linear_loop_radius(actor, weights=w, obs=x)
+    assert got["radius"] == pytest.approx(want, rel=1e-3) and got["gain_norm"] == pytest.approx(np.linalg.norm(fd), rel=1e-3)
+    at_zero = C.linear_loop_radius(actor, weights=w)
+    assert C.linear_loop_radius(actor, weights=w, obs=torch.zeros(3, 200)) == pytest.approx(at_zero, rel=1e-6)
+    assert C.linear_loop_radius(actor, weights=w, obs=x * 200)["gain_norm"] < 0.5 * at_zero["gain_norm"]
+
+
+def test_ppo_shield_at_visited_observations_holds_the_bound_and_the_off_policy_agents_refuse_it(tmp_path):
+    """loop_linearise_at="visited": PPO's shield linearises at its rollout's observations, so a bound
+    below the starting loop still undoes every step; DDPG has no such rollout and says so."""
+    from agents.mlp import actor_hash
+
+    _, out, cfg = _train("ppo", tmp_path, select="final", loop_radius_max=0.5, loop_check_every=8,
+                         loop_shield="project", loop_linearise_at="visited")
+    torch.manual_seed(0)
+    start = actor_hash(C.make_actor(cfg))
+    held, _ = load_actor(C.actor_file_for(out))
+    assert actor_hash(held) == start
+    with pytest.raises(BadInput, match="loop_linearise_at"):
+        _train("ddpg", tmp_path, loop_radius_max=0.9, loop_linearise_at="visited")
+    with pytest.raises(BadInput, match="loop_linearise_at"):
+        _train("ppo", tmp_path, loop_radius_max=0.9, loop_linearise_at="mean")
+
+
 def test_ppo_stability_shield_holds_the_actor_inside_the_bound(tmp_path):
     """PPO with loop_radius_max below its starting loop's radius, checked after each rollout's 8
     updates: every step is undone (project keeps no fraction of it), so the actor file holds the

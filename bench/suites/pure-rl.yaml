@@ -4,12 +4,15 @@
 # PSD-peak reduction among evaluations that lower every sensor's RMS, exciter seeds 1000+, never the
 # evaluation seed 0): model selection on the test tones, reported as such. The selection rule is the
 # one the exploratory runs used (agents/policies/README.md, "Pure PPO"), fixed before this suite ran.
-#   avcbench bench pure-rl       (resumable; 9 min with --jobs 2 on the 2-core Intel Xeon VM of session 7)
+# The second arm adds the stability shield linearised at the rollout's observations
+# (`loop_linearise_at: visited`, session 7), same budget and seeds.
+#   avcbench bench pure-rl       (resumable; about 17 min with --jobs 2 on the 2-core Intel Xeon VM of session 7)
 description: >-
   Pure RL on `fir`: PPO from the near-zero actor (no teacher; PPO's defaults), 2,000,000 plant-steps x 3
   training seeds, the best periodic sim1 evaluation kept (model selection, exciter seeds 1000+);
-  scored on `fir` (simulation) and on `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz
-  sine, 30 s after 5 s.
+  `ppo-shield@fir` adds the stability shield (the loop linearised at the rollout's observations must keep
+  a spectral radius <= 0.998 on `fir`, else the step is shortened). Scored on `fir` (simulation) and on
+  `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine, 30 s after 5 s.
 
 require_all: false
 
@@ -18,9 +21,12 @@ evaluation: {seconds: 30, warmup: 5, model: fir}
 define:
   ppo@fir: {train: {agent: ppo, plant: fir, steps: 2000000, seeds: [0, 1, 2],
             set: {threads: 1, eval_every_steps: 50000}}}
+  ppo-shield@fir: {train: {agent: ppo, plant: fir, steps: 2000000, seeds: [0, 1, 2],
+                   set: {threads: 1, eval_every_steps: 50000, loop_radius_max: 0.998, loop_shield: project,
+                         loop_check_every: 48, loop_linearise_at: visited}}}
 
 grids:
-  - controllers: [none, ppo@fir]
+  - controllers: [none, ppo@fir, ppo-shield@fir]
     plants: [fir, rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
