@@ -6,7 +6,7 @@
 # one the exploratory runs used (agents/policies/README.md, "Pure PPO"), fixed before this suite ran.
 # The second arm adds the stability shield linearised at the rollout's observations
 # (`loop_linearise_at: visited`, session 7), same budget and seeds.
-#   avcbench bench pure-rl       (resumable; about 17 min with --jobs 2 on the 2-core Intel Xeon VM of session 7)
+#   avcbench bench pure-rl       (resumable; 19 min with --jobs 2 on the 2-core Intel Xeon VM of session 7)
 description: >-
   Pure RL on `fir`: PPO from the near-zero actor (no teacher; PPO's defaults), 2,000,000 plant-steps x 3
   training seeds, the best periodic sim1 evaluation kept (model selection, exciter seeds 1000+);
