@@ -55,6 +55,26 @@ class PPOConfig(C.CommonConfig):
     anneal_lr: bool = False
     """Anneal every learning rate linearly to 0 over ``total_steps``, per rollout (CleanRL's and
     TorchRL's sota PPO do; off by default, as the shipped ppo policy was trained)."""
+    loop_restore_radius: float = 0.0
+    """0 = off. After each rollout's updates, if the actor's small-signal loop on the training plant's
+    FIR model has a pole beyond this radius, gradient steps on the poles' excess move the actor back
+    inside (``rl_common.LoopRestore``)."""
+    cross_row_baseline: bool = False
+    """Subtract from each row's GAE advantage the mean advantage, at the same step, of the other rows
+    of its exciter group (needs ``exciter_groups`` with >= 2 rows per group). The rows of a group see
+    the same exciter, so this removes the part of the return the exciter decides and no action of
+    the row can change: a baseline (it depends on other rows only), so the gradient stays unbiased."""
+
+
+def cross_row_advantage(adv: torch.Tensor, groups: int) -> torch.Tensor:
+    """Leave-one-out baseline over exciter groups: ``adv`` (B, T, 1) -> adv[i] minus the mean of
+    adv[j] over the other rows j of i's group at the same step. Rows r with the same
+    ``r // (B // groups)`` form a group (``plants.envs`` ``exciter_groups``)."""
+    b = adv.shape[0]
+    n = b // groups
+    a = adv.reshape(groups, n, *adv.shape[1:])
+    others = (a.sum(1, keepdim=True) - a) / (n - 1)
+    return (a - others).reshape(adv.shape)
 
 
 def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
@@ -96,6 +116,11 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     log = log or (lambda m: print(m, file=sys.stderr))
     C.seed_everything(cfg.seed, cfg.threads)
     init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
+    if cfg.cross_row_baseline and not (cfg.exciter_groups and cfg.num_envs // cfg.exciter_groups >= 2):
+        from plants.errors import BadInput
+
+        raise BadInput(f"cross_row_baseline needs exciter_groups with >= 2 rows each (num_envs {cfg.num_envs}, "
+                       f"exciter_groups {cfg.exciter_groups})")
     a = make_agent(cfg, init_state)
     policy, loss, opt = a["policy"], a["loss"], a["opt"]
     modules = {"loss": loss, "opt": opt}
@@ -145,6 +170,7 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     # the stability shield acts on the mean network; PPO's one optimizer also moves the critic, so a
     # rollback leaves the learning rates alone
     shield = C.StabilityShield(a["actor"], None, cfg, log) if cfg.loop_radius_max else None
+    restore = C.LoopRestore(cfg.plant, cfg.loop_restore_radius) if cfg.loop_restore_radius else None
     shield_rng = torch.Generator().manual_seed(cfg.seed)   # its own stream: the run's RNG is not touched
     try:
         while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
@@ -173,8 +199,10 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             # --- the algorithm: GAE advantages, then clipped-ratio epochs over minibatches ---
             with torch.no_grad():
                 a["adv"](data)
+                if cfg.cross_row_baseline:
+                    data.set("advantage", cross_row_advantage(data.get("advantage"), cfg.exciter_groups))
             flat = data.reshape(-1)
-            if shield is not None and cfg.loop_linearise_at == "visited":
+            if shield is not None and cfg.loop_linearise_at in ("visited", "zero+visited"):
                 pick = torch.randperm(flat.shape[0], generator=shield_rng)[:256]
                 shield.obs = flat.get("observation")[pick]
             for _ in range(cfg.epochs):
@@ -190,6 +218,8 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
                     updates += 1
                     if shield is not None:
                         shield.check(updates)
+            if restore is not None:
+                restore.restore(a["actor"])
             ret = col.pop_returns()
             bar.update(b * t_roll, steps, updates, ret)
             curve.add(plant_steps=steps, wall_s=round(wall(), 2), episode_return=("" if ret is None else ret),

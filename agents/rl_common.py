@@ -55,6 +55,9 @@ class CommonConfig:
     """RMS (V) of white measurement noise on the training env's sensors (observation and reward; 0 =
     none, the paper's FIR simulation). Feedback passes it on at every frequency, so a loop that drifts
     towards instability out of the 50-60 Hz band costs reward there (see the policies README)."""
+    exciter_groups: int = 0
+    """Common random numbers in training: the ``num_envs`` rows share G exciter realisations,
+    ``num_envs / G`` rows each (0 = every row its own, the default; ``plants.envs`` option)."""
     loop_radius_max: float = 0.0
     """Stability shield (0 = off): every ``loop_check_every`` updates (after the critic warm-up of the
     off-policy agents), the actor's loop linearised on the training plant's FIR model
@@ -70,7 +73,8 @@ class CommonConfig:
     loop_linearise_at: str = "zero"
     """Where the shield linearises the actor: "zero" (obs = 0: the small-signal loop) or "visited" (the
     mean Jacobian over 256 observations of the latest rollout: the loop around the operating point the
-    exciter holds, where a tanh actor's gain is lower; PPO only)."""
+    exciter holds, where a tanh actor's gain is lower; PPO only) or "zero+visited" (both loops must
+    stay inside; PPO only)."""
     num_envs: int = 64
     """Plants stepped together (rows of the batched env)."""
     episode_steps: int = 2_000
@@ -239,7 +243,7 @@ def make_train_env(cfg: CommonConfig):
 
     return make_env(cfg.plant, batch_size=cfg.num_envs, scenario=cfg.scenario, seed=cfg.seed,
                     max_steps=cfg.episode_steps, random_tones=cfg.random_tones,
-                    sensor_noise_v=cfg.train_sensor_noise_v)
+                    sensor_noise_v=cfg.train_sensor_noise_v, exciter_groups=getattr(cfg, "exciter_groups", 0))
 
 
 def auto_reward_scale(cfg: CommonConfig, n_steps: int = 3000) -> float:
@@ -564,6 +568,85 @@ def linear_loop_matrix(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return m
 
 
+class LoopRestore:
+    """Moves an actor's small-signal loop (linearised at obs = 0, on the training plant's FIR model;
+    ``linear_loop_matrix``) back inside a pole radius by gradient steps on
+    P = sum over the loop's poles p of max(0, |p| - radius)^2.
+
+    The policy gradient of a discounted return hardly sees a loop pole that drifts towards the unit
+    circle out of the trained band (its ringing outlasts the ~1 / (1 - gamma) horizon and the 50-60 Hz
+    exciter does not excite it). A shield (``StabilityShield``) can only shorten the step that crossed;
+    this tells the actor which way is stable. The steps are plain gradient steps outside the
+    optimiser (an Adam step moves every weight by about its learning rate, far past a linearisation):
+    the Gauss-Newton length 2 P / |grad P|^2, halved until P falls, at most ``max_steps`` of them."""
+
+    def __init__(self, plant: str, radius: float, weights=None, max_steps: int = 8):
+        from plants.registry import design_model_weights
+
+        if not 0 < radius < 1:
+            raise BadInput(f"loop_restore_radius must be in (0, 1), got {radius}")
+        try:
+            w = design_model_weights(plant) if weights is None else weights
+        except Exception as exc:
+            raise BadInput(f"loop_restore_radius needs an FIR training plant; {plant!r}: {exc}") from None
+        self.m0 = torch.from_numpy(linear_loop_matrix(np.zeros((N_ACT, OBS_DIM)), w))
+        self.g0 = torch.from_numpy(np.asarray(w)[:, 1:, 0].astype(np.float64))     # (4 sensors, 4 actuators)
+        self.radius, self.max_steps = float(radius), int(max_steps)
+        self.restores = 0
+
+    def penalty(self, actor: ActorMLP, grad: bool = False):
+        """(P, largest pole radius, {parameter: dP/dparameter} if ``grad``)."""
+        params = [p for p in actor.parameters() if p.requires_grad]
+        with torch.enable_grad() if grad else torch.no_grad():
+            jac = torch.autograd.functional.jacobian(actor, torch.zeros(OBS_DIM), create_graph=grad).double()
+            m = self.m0.clone()
+            m[:N_ACT, :OBS_DIM] = self.g0 @ jac
+            m[OBS_DIM:OBS_DIM + N_ACT, :OBS_DIM] = jac
+            mod = torch.linalg.eigvals(m).abs()
+            pen = torch.relu(mod - self.radius).pow(2).sum()
+            g = {}
+            if grad and float(pen.detach()) > 0:
+                gs = torch.autograd.grad(pen, params, allow_unused=True)
+                g = {p: gi.to(p.dtype) for p, gi in zip(params, gs) if gi is not None}
+        return float(pen.detach()), float(mod.detach().max()), g
+
+    def restore(self, actor: ActorMLP) -> tuple[float, float]:
+        """Step ``actor`` in place until no pole is beyond ``radius`` (or ``max_steps``); returns the
+        largest pole radius (before, after)."""
+        pen, top0, g = self.penalty(actor, grad=True)
+        top = top0
+        for _ in range(self.max_steps):
+            if pen <= 0:
+                break
+            norm2 = sum(float(gi.pow(2).sum()) for gi in g.values())
+            if not np.isfinite(norm2) or norm2 <= 0:
+                break
+            start = {p: p.detach().clone() for p in g}
+            step = 2 * pen / norm2      # Gauss-Newton: to zero excess on the linearised poles
+            for _ in range(10):      # halve until the penalty falls
+                with torch.no_grad():
+                    for p, gi in g.items():
+                        p.copy_(start[p] - step * gi)
+                new_pen, new_top, _ = self.penalty(actor)
+                if new_pen < pen:
+                    break
+                step *= 0.5
+            else:
+                with torch.no_grad():
+                    for p in g:
+                        p.copy_(start[p])
+                break
+            pen, top, g = self.penalty(actor, grad=True)
+        if top0 > self.radius:
+            self.restores += 1
+        return top0, top
+
+
+LINEARISE_AT = ("zero", "visited", "zero+visited")
+"""Where the stability shield linearises the actor: at obs = 0 (the small-signal loop), at the mean
+Jacobian over the latest rollout's observations (PPO), or both, keeping the worse radius."""
+
+
 class StabilityShield:
     """The ``loop_radius_max`` option of the off-policy agents: keeps the actor's linearised loop on
     the training plant's FIR model inside the radius, by going back to the last accepted weights."""
@@ -577,8 +660,9 @@ class StabilityShield:
             self.weights = design_model_weights(cfg.plant)
         except Exception as exc:
             raise BadInput(f"loop_radius_max needs an FIR training plant; {cfg.plant!r}: {exc}") from None
-        if getattr(cfg, "loop_linearise_at", "zero") not in ("zero", "visited"):
-            raise BadInput(f"loop_linearise_at must be 'zero' or 'visited', got {cfg.loop_linearise_at!r}")
+        if getattr(cfg, "loop_linearise_at", "zero") not in LINEARISE_AT:
+            raise BadInput(f"loop_linearise_at must be one of {', '.join(map(repr, LINEARISE_AT))}, "
+                           f"got {cfg.loop_linearise_at!r}")
         self.actor, self.opt, self.cfg = actor, opt_actor, cfg
         self.obs = None   # "visited": the caller sets the observations (N, 200) to linearise at
         self.log = log or (lambda m: print(m, file=sys.stderr))
@@ -587,8 +671,13 @@ class StabilityShield:
         self.last_radius = float("nan")
 
     def _radius(self) -> float:
-        at = self.obs if getattr(self.cfg, "loop_linearise_at", "zero") == "visited" else None
-        return linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights, obs=at)["radius"]
+        where = getattr(self.cfg, "loop_linearise_at", "zero")
+        r = lambda at: linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights, obs=at)["radius"]  # noqa: E731
+        if where == "zero":
+            return r(None)
+        if where == "visited":
+            return r(self.obs)
+        return max(r(None), r(self.obs))    # "zero+visited": the worse of the two loops
 
     def check(self, updates: int) -> None:
         """Enforce the bound if ``updates`` is a check point (every ``loop_check_every``, after the warm-up)."""

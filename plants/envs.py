@@ -22,6 +22,10 @@ Exciter: tonal scenarios are exact (closed form, random phases per row and reset
 scenario's filter (4th-order Butterworth band-pass, scaled to the scenario's RMS) run as a stream
 with per-row filter state, so long episodes cost O(1) per step. Option ``random_tones=K`` adds K sines
 per row at frequencies drawn uniformly in the scenario's band (``tone_amp_v`` range), redrawn at reset.
+Option ``exciter_groups=G`` (common random numbers): G realisations instead of B, rows ``r`` with the same
+``r // (B // G)`` share one (``VibrationEnv.exciter_group``); a group's realisation is redrawn when all its
+rows reset together, and a row reset alone rejoins its group's running exciter (FIR plants: in its
+steady state, from the group's last samples).
 
 Plants: ``fir``, ``fir:PATH`` and ``perturbed:*`` are stepped by the env's own float32 ``FIRPlant``
 (its compiled batch kernel, ``plants.fir_kernel``; sensors are handed to torch without a copy;
@@ -51,7 +55,7 @@ _CHUNK = 1024  # exciter samples generated per row at a time
 _GEN_ROWS = 64  # exciter rows generated together
 RING_SLACK = 128  # observation ring: steps between two fresh buffers (see ``VibrationEnv._obs_push``)
 
-_OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype", "sensor_noise_v"}
+_OPTIONS = {"max_steps", "random_tones", "tone_amp_v", "dtype", "sensor_noise_v", "exciter_groups"}
 
 
 def _kernels():
@@ -219,13 +223,16 @@ class VibrationEnv(EnvBase):
         sensor_noise_v: RMS (V) of white measurement noise added to what the agent sees and is
             rewarded on (0: none, the default). It never enters the plant; through a feedback loop it
             does, so a lightly damped loop pole anywhere in 0-500 Hz shows in the reward.
+        exciter_groups: G > 0 drives the B rows with G exciter realisations, B / G rows each (common
+            random numbers: rows of a group differ only by what the controller did; they share
+            their sensor noise too); 0, the default, gives every row its own.
     """
 
     batch_locked = True
 
     def __init__(self, plant: str = "fir", batch_size: int = 1, scenario: str = "noise", seed: int = 0,
                  max_steps: int = PAPER_EPISODE_STEPS, random_tones: int = 0, tone_amp_v=(0.05, 0.4),
-                 dtype=torch.float32, sensor_noise_v: float = 0.0):
+                 dtype=torch.float32, sensor_noise_v: float = 0.0, exciter_groups: int = 0):
         from plants.registry import make_plant, parse_plant_name
         from plants.scenarios import make_scenario
 
@@ -239,6 +246,12 @@ class VibrationEnv(EnvBase):
             raise BadInput(f"sensor_noise_v must be a finite RMS >= 0 V, got {sensor_noise_v}")
         self.sensor_noise_v = float(sensor_noise_v)
         b = int(batch_size)
+        g = int(exciter_groups)
+        if g < 0 or g > b or (g and b % g):
+            raise BadInput(f"exciter_groups must be 0 or a divisor of batch_size {b}, got {exciter_groups}")
+        self._groups = g
+        self.exciter_group = np.arange(b) // (b // g) if g else np.arange(b)
+        """(B,) int: the exciter realisation each row is driven by."""
         super().__init__(batch_size=torch.Size([b]), device="cpu")
         # mutable per-step state lives in a plain namespace: EnvBase.__setattr__ is slow
         self._s = types.SimpleNamespace()
@@ -263,7 +276,10 @@ class VibrationEnv(EnvBase):
             self._fir = FIRPlant(w, batch_size=b if w.ndim == 3 else None,
                                  dtype=np.float64 if dtype == torch.float64 else np.float32, name=self.plant.name)
             self._drive_t = np.zeros((5, b), dtype=self._fir.dtype)
-        self._exc = _Exciter(self.scenario, b, self.fs_hz, random_tones, tuple(tone_amp_v))
+        self._exc = _Exciter(self.scenario, g or b, self.fs_hz, random_tones, tuple(tone_amp_v))
+        if g:   # each group's last samples, a ring (oldest at _gpos), for rows that reset alone
+            self._ghist = np.zeros((g, (self._taps if self._is_fir else 0) + HISTORY))
+            self._gpos = 0
         # per-step state in numpy (cheaper small ops than torch); a returned tensor shares memory with
         # the array it came from, so no entry that was handed out is ever written again
         self._np_dtype = np.float64 if dtype == torch.float64 else np.float32
@@ -362,6 +378,20 @@ class VibrationEnv(EnvBase):
         hist[:, 0::5] = x0_past[:, ::-1][:, :n]  # x0 at lags 0..N-1, newest first; actuators off
         self._fir.set_rows(rows, window=hist)
 
+    def _exciter_reset(self, mask: np.ndarray, n_past: int) -> np.ndarray:
+        """Redraw the exciter of the rows in ``mask`` (B,) bool; their last ``n_past`` samples before
+        the episode start, (R, n_past) V, oldest first. With groups, only groups whose rows all reset
+        are redrawn; the others' rows get their group's running samples."""
+        if not self._groups:
+            return self._exc.reset(mask, self._rng, n_past)
+        g = self._groups
+        gmask = mask.reshape(g, -1).all(1)
+        past_g = self._exc.reset(gmask, self._rng, self._ghist.shape[1])
+        if gmask.any():   # the ring is read from _gpos on: store the new past so that it reads in order
+            self._ghist[gmask] = np.roll(past_g, self._gpos, axis=1)
+        ordered = np.roll(self._ghist, -self._gpos, axis=1)[:, self._ghist.shape[1] - n_past:]
+        return ordered[self.exciter_group[mask]]
+
     def _plant_step(self, drive: np.ndarray) -> np.ndarray:
         """drive (B, 5) V (any memory layout) -> sensors (B, 4) V (a new array of the env's dtype)."""
         if self._is_fir:
@@ -389,10 +419,10 @@ class VibrationEnv(EnvBase):
             if self._is_fir:
                 if self._redraw_members:
                     self._redraw(rows)
-                self._preroll(rows, self._exc.reset(mask, self._rng, self._taps + HISTORY))
+                self._preroll(rows, self._exciter_reset(mask, self._taps + HISTORY))
             else:
                 self.plant.reset(mask)
-                self._exc.reset(mask, self._rng)
+                self._exciter_reset(mask, 0)
                 self._s.obs[rows] = 0
         false = np.zeros((self._b, 1), dtype=bool)
         return self._td({"observation": self._s.obs, "step_count": self._s.steps.copy(),
@@ -408,10 +438,18 @@ class VibrationEnv(EnvBase):
         bad = check_clip(a, drive_t, DRIVE_LIMIT_V)      # the drives' rows 1..4, clipped like the hardware
         if bad >= 0:
             raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
-        drive_t[0] = self._exc.next()
+        if self._groups:
+            x0 = self._exc.next()
+            self._ghist[:, self._gpos] = x0
+            self._gpos = (self._gpos + 1) % self._ghist.shape[1]
+            drive_t[0] = x0[self.exciter_group]
+        else:
+            drive_t[0] = self._exc.next()
         y = self._plant_step(drive_t.T)
-        if self.sensor_noise_v:
-            y = y + self._noise_rng.standard_normal(y.shape, dtype=y.dtype) * y.dtype.type(self.sensor_noise_v)
+        if self.sensor_noise_v:   # with exciter groups the rows of a group share their noise too
+            shape = (self._groups, y.shape[1]) if self._groups else y.shape
+            noise = self._noise_rng.standard_normal(shape, dtype=y.dtype)
+            y = y + (noise[self.exciter_group] if self._groups else noise) * y.dtype.type(self.sensor_noise_v)
         col = self._obs_slot()
         reward = np.empty((self._b, 1), dtype=y.dtype)
         push_reward(y, self._s.ring, col, reward)       # lag 0 of the observation, and the reward
@@ -461,7 +499,8 @@ class VibrationEnv(EnvBase):
 
     def exciter_info(self) -> dict:
         """Frequencies (Hz) and amplitudes (V) of the tones currently driving each row."""
-        return {"freqs_hz": self._exc.freqs.copy(), "amps_v": self._exc.amps.copy()}
+        grp = self.exciter_group if self._groups else slice(None)
+        return {"freqs_hz": self._exc.freqs[grp].copy(), "amps_v": self._exc.amps[grp].copy()}
 
 
 def make_env(plant: str = "fir", batch_size: int = 1, scenario: str = "noise", seed: int = 0,
@@ -469,7 +508,8 @@ def make_env(plant: str = "fir", batch_size: int = 1, scenario: str = "noise", s
     """The batched TorchRL environment (contract entry point). Options: ``max_steps`` (episode
     length, default 1e5), ``random_tones`` (K extra random in-band sines per row), ``tone_amp_v``
     ((lo, hi) V), ``dtype`` (torch dtype, default float32), ``sensor_noise_v`` (white measurement noise,
-    RMS V, default 0). Unknown options raise ``BadInput``."""
+    RMS V, default 0), ``exciter_groups`` (G shared exciter realisations, default 0: one per row).
+    Unknown options raise ``BadInput``."""
     unknown = set(options) - _OPTIONS
     if unknown:
         raise BadInput(f"make_env: unknown option(s) {', '.join(sorted(unknown))}; accepted: {', '.join(sorted(_OPTIONS))}")

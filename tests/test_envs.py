@@ -307,3 +307,40 @@ def test_sensor_noise_is_measurement_noise_seen_and_rewarded_but_not_in_the_plan
     assert abs(float(d[1:].flatten(1).mul(d[:-1].flatten(1)).mean()) / 1e-4) < 0.02   # white: no lag-1 correlation
     with pytest.raises(BadInput, match="sensor_noise_v"):
         make_env("fir", batch_size=2, sensor_noise_v=-0.1)
+
+
+def test_exciter_groups_drive_the_rows_of_a_group_with_one_realisation():
+    """exciter_groups=G (common random numbers): with zero drives the rows of a group read the same
+    vibration and other groups other vibration; a row reset alone rejoins its group's running exciter
+    in the steady state (as its group-mates read), a group reset together gets a new realisation."""
+    env = make_env("fir", batch_size=6, scenario="noise", seed=1, max_steps=10**6, exciter_groups=3)
+    assert env.exciter_group.tolist() == [0, 0, 1, 1, 2, 2]
+    td = env.reset()
+    td["action"] = torch.zeros(6, 4)
+    for _ in range(137):
+        out, td = env.step_and_maybe_reset(td)
+    y = out["next", "observation"]
+    assert torch.equal(y[0], y[1]) and torch.equal(y[4], y[5])
+    assert float((y[0] - y[2]).abs().max()) > 1e-3
+    alone = torch.zeros(6, 1, dtype=torch.bool)
+    alone[1] = True
+    td = env.reset(td.set("_reset", alone))
+    assert int(td["step_count"][1]) == 0 and int(td["step_count"][0]) == 137
+    assert torch.allclose(td["observation"][1], td["observation"][0], atol=1e-6)   # float64 preroll, float32 kernel
+    together = torch.zeros(6, 1, dtype=torch.bool)
+    together[2:4] = True
+    before = td["observation"][2].clone()
+    td = env.reset(td.set("_reset", together))
+    assert torch.equal(td["observation"][2], td["observation"][3])
+    assert float((td["observation"][2] - before).abs().max()) > 1e-3
+    td["action"] = torch.zeros(6, 4)
+    out = env.step(td)["next", "observation"]
+    assert torch.allclose(out[0], out[1], atol=1e-6) and torch.equal(out[2], out[3])
+    noisy = make_env("fir", batch_size=4, scenario="noise", seed=1, sensor_noise_v=0.01, exciter_groups=2)
+    tn = noisy.reset()
+    tn["action"] = torch.zeros(4, 4)
+    yn = noisy.step(tn)["next", "observation"]
+    assert torch.equal(yn[0], yn[1]) and not torch.equal(yn[1], yn[2])    # a group shares its noise too
+    for bad in (-1, 4, 7):
+        with pytest.raises(BadInput, match="exciter_groups"):
+            make_env("fir", batch_size=6, exciter_groups=bad)

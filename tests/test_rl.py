@@ -324,3 +324,66 @@ def test_ppo_stability_shield_holds_the_actor_inside_the_bound(tmp_path):
     assert actor_hash(held) == start and actor_hash(free) != start
     evals = C.load_checkpoint(out_held, "ppo")["extra"]["evals"]
     assert evals and all(0.5 < ev["loop"]["radius"] < 1 for _, ev in evals)
+
+
+def test_the_cross_row_baseline_removes_what_the_shared_exciter_decides_and_nothing_of_the_row_itself():
+    """PPO's cross_row_baseline: within a group the advantage part common to all rows (what the shared
+    exciter decides) vanishes exactly; what is left for row i is its own part minus the mean of its
+    group-mates', so row i's baseline does not depend on row i (d out_i / d adv_i = 1): unbiased."""
+    from agents.ppo import cross_row_advantage
+
+    g = torch.Generator().manual_seed(0)
+    common = torch.randn(2, 1, 30, 1, generator=g) * 100          # 2 groups, per step
+    own = torch.randn(2, 4, 30, 1, generator=g)
+    adv = (common + own).reshape(8, 30, 1).requires_grad_(True)
+    out = cross_row_advantage(adv, groups=2)
+    mates = (own.sum(1, keepdim=True) - own) / 3
+    assert torch.allclose(out, (own - mates).reshape(8, 30, 1), atol=1e-4)
+    jac = torch.autograd.grad(out[5, 7, 0], adv)[0]
+    assert jac[4:8, 7, 0].tolist() == pytest.approx([-1 / 3, 1.0, -1 / 3, -1 / 3])
+    assert torch.count_nonzero(jac) == 4                           # the step's own group only
+
+
+def test_ppo_trains_with_common_random_numbers_and_refuses_the_baseline_without_groups(tmp_path):
+    res, _, _ = _train("ppo", tmp_path, exciter_groups=2, cross_row_baseline=True)
+    assert res["plant_steps"] >= 800
+    for groups in (0, 8):    # 8 rows: no groups, or groups of one row
+        with pytest.raises(BadInput, match="cross_row_baseline"):
+            _train("ppo", tmp_path, exciter_groups=groups, cross_row_baseline=True)
+
+
+def test_loop_restore_moves_an_unstable_actor_inside_the_radius_and_leaves_a_stable_one_alone():
+    """LoopRestore: gradient steps on the poles' excess take an actor whose small-signal loop on fir is
+    unstable (radius ~1.03) back inside 0.999, as linear_loop_radius then measures; the penalty's
+    gradient agrees with finite differences; an actor already inside is not touched."""
+    from agents.mlp import actor_hash
+    from plants.registry import design_model_weights
+
+    w = design_model_weights("fir")
+    torch.manual_seed(0)
+    actor = C.make_actor(C.CommonConfig())
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(200)
+    r = C.LoopRestore("fir", 0.999, weights=w, max_steps=30)
+    before = C.linear_loop_radius(actor, weights=w)["radius"]
+    pen, top, g = r.penalty(actor, grad=True)
+    assert before > 1.01 and top == pytest.approx(before, rel=1e-9) and pen > 0
+    p = actor.net[-1].weight
+    d = torch.zeros_like(p)
+    d[1, 3] = 1e-4
+    with torch.no_grad():
+        p += d
+        up = r.penalty(actor)[0]
+        p -= 2 * d
+        down = r.penalty(actor)[0]
+        p += d
+    assert float(g[p][1, 3]) == pytest.approx((up - down) / 2e-4, rel=0.05)
+    first, last = r.restore(actor)
+    assert first == pytest.approx(before, rel=1e-9)
+    assert last <= 0.999 + 1e-9 and C.linear_loop_radius(actor, weights=w)["radius"] == pytest.approx(last, rel=1e-9)
+    torch.manual_seed(0)
+    calm = C.make_actor(C.CommonConfig())
+    h = actor_hash(calm)
+    assert r.restore(calm)[0] < 0.999 and actor_hash(calm) == h
+    with pytest.raises(BadInput, match="loop_restore_radius"):
+        C.LoopRestore("fir", 1.0)
