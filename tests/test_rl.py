@@ -261,7 +261,8 @@ def test_robust_policies_were_trained_with_domain_randomisation_from_the_robust_
 def test_the_loop_linearised_at_visited_observations_uses_the_mean_jacobian_there():
     """linear_loop_radius(obs=X) linearises with mean_i J(x_i): checked against central differences of
     the actor at each x_i; at X = 0 it is the obs = 0 loop; and a tanh actor driven into saturation has
-    a smaller gain there than at 0 (why the obs = 0 bound is conservative for it)."""
+    a smaller gain there than at 0 (why the obs = 0 bound is conservative for it); the shield's
+    "zero+visited" keeps the worse of the two radii."""
     from plants.registry import design_model_weights
 
     torch.manual_seed(1)
@@ -285,6 +286,15 @@ def test_the_loop_linearised_at_visited_observations_uses_the_mean_jacobian_ther
     at_zero = C.linear_loop_radius(actor, weights=w)
     assert C.linear_loop_radius(actor, weights=w, obs=torch.zeros(3, 200)) == pytest.approx(at_zero, rel=1e-6)
     assert C.linear_loop_radius(actor, weights=w, obs=x * 200)["gain_norm"] < 0.5 * at_zero["gain_norm"]
+    from agents.ppo import PPOConfig
+
+    radii = {}
+    for where in ("zero", "visited", "zero+visited"):   # the shield's radius: at 0, at the rollout's obs, the worse
+        shield = C.StabilityShield(actor, None, PPOConfig(loop_radius_max=0.9, loop_linearise_at=where))
+        shield.obs = x * 200
+        radii[where] = shield._radius()
+    assert radii["zero"] == pytest.approx(at_zero["radius"]) and radii["visited"] < radii["zero"]
+    assert radii["zero+visited"] == max(radii["zero"], radii["visited"])
 
 
 def test_ppo_shield_at_visited_observations_holds_the_bound_and_the_off_policy_agents_refuse_it(tmp_path):
