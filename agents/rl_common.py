@@ -69,7 +69,9 @@ class CommonConfig:
     loop_shield: str = "rollback"
     """What the shield does to a step across: "rollback" (the last accepted weights; the actor's Adam
     state cleared and its lr halved, for agents with an actor optimizer of their own) or "project" (the
-    largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept)."""
+    largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept) or "tangent" (the step
+    less its component along the gradient of the excess of the loop's poles beyond radius - 0.002, the
+    part that moved them outwards; then as "project" if still outside; obs = 0 only)."""
     loop_linearise_at: str = "zero"
     """Where the shield linearises the actor: "zero" (obs = 0: the small-signal loop) or "visited" (the
     mean Jacobian over 256 observations of the latest rollout: the loop around the operating point the
@@ -654,8 +656,10 @@ class StabilityShield:
     def __init__(self, actor: ActorMLP, opt_actor, cfg, log=None):
         from plants.registry import design_model_weights
 
-        if getattr(cfg, "loop_shield", "rollback") not in ("rollback", "project"):
-            raise BadInput(f"loop_shield must be 'rollback' or 'project', got {cfg.loop_shield!r}")
+        if getattr(cfg, "loop_shield", "rollback") not in ("rollback", "project", "tangent"):
+            raise BadInput(f"loop_shield must be 'rollback', 'project' or 'tangent', got {cfg.loop_shield!r}")
+        if cfg.loop_shield == "tangent" and getattr(cfg, "loop_linearise_at", "zero") != "zero":
+            raise BadInput("loop_shield='tangent' linearises at obs = 0 (loop_linearise_at='zero')")
         try:
             self.weights = design_model_weights(cfg.plant)
         except Exception as exc:
@@ -669,6 +673,7 @@ class StabilityShield:
         self.safe = {k: v.detach().clone() for k, v in actor.state_dict().items()}
         self.rollbacks = 0
         self.last_radius = float("nan")
+        self.tangent = None     # "tangent": the LoopRestore whose penalty gradient gives the outward direction
 
     def _radius(self) -> float:
         where = getattr(self.cfg, "loop_linearise_at", "zero")
@@ -694,7 +699,27 @@ class StabilityShield:
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
             return
         self.rollbacks += 1
-        if cfg.loop_shield == "project":
+        if cfg.loop_shield == "tangent":
+            # drop the step's component along the gradient of the near-boundary poles' excess (the part
+            # that moved them outwards) and keep the rest; then halve as "project" does if still outside
+            if self.tangent is None:
+                self.tangent = LoopRestore(cfg.plant, min(max(1e-6, cfg.loop_radius_max - 0.002), 1 - 1e-6), weights=self.weights)
+            _, _, grad = self.tangent.penalty(self.actor, grad=True)
+            params = dict(self.actor.named_parameters())
+            step = {k: v.detach().clone() - self.safe[k] for k, v in self.actor.state_dict().items()}
+            # only what the optimiser moved (untrained biases, a frozen layer stay where they are)
+            g = {k: grad[params[k]] for k in step if k in params and params[k] in grad and bool(step[k].any())}
+            dot = sum(float((step[k] * g[k]).sum()) for k in g)
+            norm2 = sum(float(g[k].pow(2).sum()) for k in g)
+            if dot > 0 and norm2 > 0:
+                for k in g:
+                    step[k] = step[k] - (dot / norm2) * g[k]
+            with torch.no_grad():
+                self.actor.load_state_dict({k: self.safe[k] + step[k] for k in step})
+            if self._radius() <= cfg.loop_radius_max:
+                self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+                return
+        if cfg.loop_shield in ("project", "tangent"):
             # the largest fraction 2^-j (j = 1..4) of the step since the last accepted weights that keeps
             # the loop inside, else the accepted weights themselves; the learning rate is kept
             step = {k: v.detach().clone() - self.safe[k] for k, v in self.actor.state_dict().items()}

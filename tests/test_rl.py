@@ -397,3 +397,39 @@ def test_loop_restore_moves_an_unstable_actor_inside_the_radius_and_leaves_a_sta
     assert r.restore(calm)[0] < 0.999 and actor_hash(calm) == h
     with pytest.raises(BadInput, match="loop_restore_radius"):
         C.LoopRestore("fir", 1.0)
+
+
+def test_the_tangent_shield_keeps_the_part_of_a_step_that_does_not_push_the_loop_out():
+    """loop_shield="tangent": a step that takes the loop past the bound loses its component along the
+    gradient of the poles' excess. A step made of an outward part plus a part orthogonal to it ends
+    inside the bound and keeps more of the orthogonal part than "project", which can only shorten both."""
+    from agents.ppo import PPOConfig
+
+    torch.manual_seed(0)
+    actor = C.make_actor(C.CommonConfig())
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(10)
+    r0 = C.linear_loop_radius(actor)["radius"]
+    assert r0 < 0.99
+    bound = r0 + 0.002
+    wp = actor.net[-1].weight
+    w = wp.detach()
+    _, _, grad = C.LoopRestore("fir", r0 - 0.01).penalty(actor, grad=True)
+    out = grad[wp] / grad[wp].norm()
+    side = torch.randn(w.shape, generator=torch.Generator().manual_seed(1))
+    side -= (side * out).sum() * out
+    side /= side.norm()
+    kept = {}
+    for mode in ("tangent", "project"):
+        a = C.make_actor(C.CommonConfig())
+        a.load_state_dict(actor.state_dict())
+        shield = C.StabilityShield(a, None, PPOConfig(loop_radius_max=bound, loop_shield=mode), log=lambda m: None)
+        with torch.no_grad():
+            a.net[-1].weight += 0.05 * w.norm() * (out + side)
+        assert C.linear_loop_radius(a)["radius"] > bound
+        shield.enforce(1)
+        assert C.linear_loop_radius(a)["radius"] <= bound + 1e-12
+        moved = a.net[-1].weight.detach() - w
+        kept[mode] = float((moved * side).sum() / (0.05 * w.norm()))
+        assert torch.count_nonzero(a.net[0].bias) == 0
+    assert kept["tangent"] > 0.9 and kept["tangent"] > kept["project"] + 0.3, kept
