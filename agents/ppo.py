@@ -7,7 +7,10 @@ is exactly ``ActorMLP``. Critic: ``ValueMLP`` (3 x 200 tanh). ``ClipPPOLoss`` + 
 TorchRL's reference (sota-implementations/ppo, MuJoCo: 1 M frames, 64-step rollouts, 10 epochs,
 clip 0.2, lr 3e-4, gamma 0.99, lambda 0.95) is adapted: gamma as the other agents, std starting at
 ``init_std`` (white policy noise is amplified out of band by the FIR model, see ``rl_common``),
-no entropy bonus, rollouts of ``rollout_steps`` per row over ``num_envs`` rows.
+no entropy bonus, rollouts of ``rollout_steps`` per row over ``num_envs`` rows. Options beyond the
+reference: common random numbers (``exciter_groups`` + ``cross_row_baseline``: rows that share an
+exciter realisation, each row's advantage taken against the others'), the stability shield
+(``loop_radius_max``) and ``loop_restore_radius`` (see ``agents/policies/README.md`` for what each did).
 
 Run: ``avcbench train ppo --plant fir --seed 0 --out runs/ppo-fir-s0.ckpt``.
 """
