@@ -225,7 +225,8 @@ class VibrationEnv(EnvBase):
             does, so a lightly damped loop pole anywhere in 0-500 Hz shows in the reward.
         exciter_groups: G > 0 drives the B rows with G exciter realisations, B / G rows each (common
             random numbers: rows of a group differ only by what the controller did; they share
-            their sensor noise too); 0, the default, gives every row its own.
+            ``sensor_noise_v`` too, but not the rig emulator's own sensor noise); 0, the default,
+            gives every row its own.
     """
 
     batch_locked = True
@@ -277,9 +278,10 @@ class VibrationEnv(EnvBase):
                                  dtype=np.float64 if dtype == torch.float64 else np.float32, name=self.plant.name)
             self._drive_t = np.zeros((5, b), dtype=self._fir.dtype)
         self._exc = _Exciter(self.scenario, g or b, self.fs_hz, random_tones, tuple(tone_amp_v))
-        if g:   # each group's last samples, a ring (oldest at _gpos), for rows that reset alone
-            self._ghist = np.zeros((g, (self._taps if self._is_fir else 0) + HISTORY))
-            self._gpos = 0
+        # FIR rows reset alone start in their group's steady state: each group's last taps + 50 samples,
+        # a ring (oldest at _gpos); other plants start from rest and need none
+        self._ghist = np.zeros((g, self._taps + HISTORY)) if g and self._is_fir else None
+        self._gpos = 0
         # per-step state in numpy (cheaper small ops than torch); a returned tensor shares memory with
         # the array it came from, so no entry that was handed out is ever written again
         self._np_dtype = np.float64 if dtype == torch.float64 else np.float32
@@ -384,8 +386,10 @@ class VibrationEnv(EnvBase):
         are redrawn; the others' rows get their group's running samples."""
         if not self._groups:
             return self._exc.reset(mask, self._rng, n_past)
-        g = self._groups
-        gmask = mask.reshape(g, -1).all(1)
+        gmask = mask.reshape(self._groups, -1).all(1)
+        if self._ghist is None:
+            self._exc.reset(gmask, self._rng)
+            return np.zeros((int(mask.sum()), 0))
         past_g = self._exc.reset(gmask, self._rng, self._ghist.shape[1])
         if gmask.any():   # the ring is read from _gpos on: store the new past so that it reads in order
             self._ghist[gmask] = np.roll(past_g, self._gpos, axis=1)
@@ -440,8 +444,9 @@ class VibrationEnv(EnvBase):
             raise BadInput(f"action holds NaN or inf (batch row {bad}); the plant state was left untouched")
         if self._groups:
             x0 = self._exc.next()
-            self._ghist[:, self._gpos] = x0
-            self._gpos = (self._gpos + 1) % self._ghist.shape[1]
+            if self._ghist is not None:
+                self._ghist[:, self._gpos] = x0
+                self._gpos = (self._gpos + 1) % self._ghist.shape[1]
             drive_t[0] = x0[self.exciter_group]
         else:
             drive_t[0] = self._exc.next()

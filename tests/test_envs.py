@@ -341,6 +341,13 @@ def test_exciter_groups_drive_the_rows_of_a_group_with_one_realisation():
     tn["action"] = torch.zeros(4, 4)
     yn = noisy.step(tn)["next", "observation"]
     assert torch.equal(yn[0], yn[1]) and not torch.equal(yn[1], yn[2])    # a group shares its noise too
+    ode = make_env("ode", batch_size=4, exciter_groups=2, max_steps=50)   # starts from rest; resets at 50
+    to = ode.reset()
+    to["action"] = torch.zeros(4, 4)
+    for _ in range(120):
+        oo, to = ode.step_and_maybe_reset(to)
+    yo = oo["next", "observation"]
+    assert torch.equal(yo[0], yo[1]) and not torch.equal(yo[1], yo[2])
     for bad in (-1, 4, 7):
         with pytest.raises(BadInput, match="exciter_groups"):
             make_env("fir", batch_size=6, exciter_groups=bad)
