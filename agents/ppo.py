@@ -71,13 +71,8 @@ class PPOConfig(C.CommonConfig):
 
 def cross_row_advantage(adv: torch.Tensor, groups: int) -> torch.Tensor:
     """Leave-one-out baseline over exciter groups: ``adv`` (B, T, 1) -> adv[i] minus the mean of
-    adv[j] over the other rows j of i's group at the same step. Rows r with the same
-    ``r // (B // groups)`` form a group (``plants.envs`` ``exciter_groups``)."""
-    b = adv.shape[0]
-    n = b // groups
-    a = adv.reshape(groups, n, *adv.shape[1:])
-    others = (a.sum(1, keepdim=True) - a) / (n - 1)
-    return (a - others).reshape(adv.shape)
+    adv[j] over the other rows j of i's group at the same step (``rl_common.leave_one_out``)."""
+    return C.leave_one_out(adv, groups)
 
 
 def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
@@ -119,11 +114,8 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     log = log or (lambda m: print(m, file=sys.stderr))
     C.seed_everything(cfg.seed, cfg.threads)
     init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
-    if cfg.cross_row_baseline and not (cfg.exciter_groups and cfg.num_envs // cfg.exciter_groups >= 2):
-        from plants.errors import BadInput
-
-        raise BadInput(f"cross_row_baseline needs exciter_groups with >= 2 rows each (num_envs {cfg.num_envs}, "
-                       f"exciter_groups {cfg.exciter_groups})")
+    if cfg.cross_row_baseline:
+        C.require_groups(cfg, "cross_row_baseline")
     a = make_agent(cfg, init_state)
     policy, loss, opt = a["policy"], a["loss"], a["opt"]
     modules = {"loss": loss, "opt": opt}

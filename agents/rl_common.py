@@ -211,6 +211,31 @@ class OffPolicyConfig(CommonConfig):
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
     explore_white_v: float = 0.002
     """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
+    cross_row_reward: bool = False
+    """Common random numbers for the critic: store each row's reward less the mean reward, at the same
+    step, of the other rows of its exciter group (needs ``exciter_groups`` with >= 2 rows per group).
+    The rows of a group share the exciter, so the exciter's own vibration energy (nearly all of the
+    reward while the drives are small) cancels; what is left depends on the row's drives, plus its
+    mates' drives, which its action cannot change. The critic's action gradient is unchanged in
+    expectation; its regression target loses the exciter's variance."""
+
+
+def leave_one_out(x: torch.Tensor, groups: int) -> torch.Tensor:
+    """Common-random-numbers baseline: ``x`` (B, ...) -> x[i] minus the mean of x[j] over the other
+    rows j of i's exciter group. Rows r with the same ``r // (B // groups)`` form a group
+    (``plants.envs`` ``exciter_groups``); the baseline of row i does not depend on row i."""
+    b = x.shape[0]
+    n = b // groups
+    a = x.reshape(groups, n, *x.shape[1:])
+    others = (a.sum(1, keepdim=True) - a) / (n - 1)
+    return (a - others).reshape(x.shape)
+
+
+def require_groups(cfg: CommonConfig, option: str) -> None:
+    """``option`` compares rows that share an exciter: refuse it without groups of >= 2 rows."""
+    if not (cfg.exciter_groups and cfg.num_envs // cfg.exciter_groups >= 2):
+        raise BadInput(f"{option} needs exciter_groups with >= 2 rows each (num_envs {cfg.num_envs}, "
+                       f"exciter_groups {cfg.exciter_groups})")
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):
@@ -1205,6 +1230,9 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                        f"loop's observations); {agent} linearises at 'zero'")
     shield = StabilityShield(actor, parts["modules"].get("opt_actor"), cfg, log) \
         if getattr(cfg, "loop_radius_max", 0.0) else None
+    cross_row = bool(getattr(cfg, "cross_row_reward", False))
+    if cross_row:
+        require_groups(cfg, "cross_row_reward")
     recent: list = []
     try:
         while steps < cfg.total_steps and not (cfg.max_wall_s and wall() >= cfg.max_wall_s):
@@ -1217,6 +1245,9 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
             r_v2 = batch_td.get(("next", "reward"))
             if cfg.effort_weight:
                 r_v2 = r_v2 - cfg.effort_weight * action.pow(2).sum(-1, keepdim=True)
+            recent.append(float(r_v2.mean()) * scale)
+            if cross_row:
+                r_v2 = leave_one_out(r_v2, cfg.exciter_groups)
             batch_td.set(("next", "reward"), r_v2 * scale)
             if n_step <= 1:
                 rb.extend(batch_td)
@@ -1226,7 +1257,6 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                     rb.extend(torch.stack(pending, dim=1))
                     pending.clear()
             steps += b
-            recent.append(float(batch_td.get(("next", "reward")).mean()))
             if steps >= cfg.learning_starts and len(rb) > 0:
                 for _ in range(cfg.updates_per_step):
                     losses = update(rb.sample())
@@ -1246,6 +1276,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                     rr.log("train/mean_reward_scaled", rr.Scalars(curve.rows[-1]["mean_reward_scaled"]))
             if steps >= next_eval:
                 next_eval = next_multiple(steps, cfg.eval_every_steps)
+                if shield is not None and updates > getattr(cfg, "critic_warmup_updates", 0):
+                    shield.enforce(updates)   # what is evaluated, and may be selected, is inside the bound
                 actor.eval()
                 ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
                 if cfg.eval_plant == "fir":

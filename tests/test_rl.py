@@ -284,7 +284,7 @@ def test_the_loop_linearised_at_visited_observations_uses_the_mean_jacobian_ther
     got = C.linear_loop_radius(actor, weights=w, obs=x)
     assert got["radius"] == pytest.approx(want, rel=1e-3) and got["gain_norm"] == pytest.approx(np.linalg.norm(fd), rel=1e-3)
     at_zero = C.linear_loop_radius(actor, weights=w)
-    assert C.linear_loop_radius(actor, weights=w, obs=torch.zeros(3, 200)) == pytest.approx(at_zero, rel=1e-6)
+    assert C.linear_loop_radius(actor, weights=w, obs=torch.zeros(3, 200)) == pytest.approx(at_zero, rel=1e-5)   # float32 kernels: batched vs single
     assert C.linear_loop_radius(actor, weights=w, obs=x * 200)["gain_norm"] < 0.5 * at_zero["gain_norm"]
     from agents.ppo import PPOConfig
 
@@ -360,6 +360,39 @@ def test_ppo_trains_with_common_random_numbers_and_refuses_the_baseline_without_
     for groups in (0, 8):    # 8 rows: no groups, or groups of one row
         with pytest.raises(BadInput, match="cross_row_baseline"):
             _train("ppo", tmp_path, exciter_groups=groups, cross_row_baseline=True)
+
+
+def test_the_cross_row_reward_cancels_the_exciters_energy_and_keeps_what_a_drive_changed(tmp_path):
+    """Off-policy cross_row_reward (common random numbers for the critic): rows of a group share the
+    exciter, so with equal drives their stored rewards are exactly 0, and a row that drives differently
+    keeps its own reward change. Over 50 steps (a secondary path's length) the exciter's energy is most
+    of the raw return's variance: without it the variance falls more than five-fold at 0.1 V drives."""
+    from plants.envs import make_env
+
+    env = make_env("fir", batch_size=6, scenario="noise", seed=3, max_steps=10**6, exciter_groups=2)
+    td = env.reset()
+    g = torch.Generator().manual_seed(0)
+    raw, stored = [], []
+    for _ in range(1200):
+        u = torch.zeros(6, 4)
+        u[1] = 0.1 * torch.randn(4, generator=g)                  # only row 1 (group 0) drives
+        td.set("action", u)
+        td = env.step(td)
+        r = td.get(("next", "reward"))
+        raw.append(r)
+        stored.append(C.leave_one_out(r, 2))
+        td = td.get("next")
+    raw, stored = torch.stack(raw)[100:], torch.stack(stored)[100:]   # (T, 6, 1) after the start-up
+    assert float(stored[:, 3:].abs().max()) <= 1e-6 * float(raw.abs().max())   # group 1: equal drives
+    assert torch.allclose(stored[:, 1], raw[:, 1] - raw[:, 0], atol=1e-6)  # rows 0 and 2 alike
+    assert torch.count_nonzero(raw[:, 1] - raw[:, 0]) > 0
+    returns = [x[:, 1, 0].unfold(0, 50, 1).sum(-1) for x in (raw, stored)]
+    assert float(returns[1].var()) < 0.2 * float(returns[0].var())
+    res, _, _ = _train("ddpg", tmp_path, exciter_groups=2, cross_row_reward=True)
+    assert res["plant_steps"] >= 800
+    for groups in (0, 8):
+        with pytest.raises(BadInput, match="cross_row_reward"):
+            _train("ddpg", tmp_path, exciter_groups=groups, cross_row_reward=True)
 
 
 def test_loop_restore_moves_an_unstable_actor_inside_the_radius_and_leaves_a_stable_one_alone():

@@ -1,10 +1,10 @@
-"""Scratch: agents.rl_common.critic_gradient_check on the critic-only checkpoints of this session."""
+"""Scratch: agents.rl_common.critic_gradient_check on critic-only training checkpoints given as paths (runs/rl4/NAME.ckpt, runs/rl9/c_crn.ckpt)."""
 import sys, json, torch
 from agents import rl_common as C, ddpg
 torch.set_num_threads(1)
 out = {}
 for name in sys.argv[1:]:
-    ck = torch.load(f"runs/rl4/{name}.ckpt", weights_only=False)
+    ck = torch.load(f"{name}", weights_only=False)
     cfg = C.config_from_dict(ddpg.DDPGConfig, ck["config"])
     a = ddpg.make_agent(cfg)
     a["loss"].load_state_dict(ck["state"]["loss"])
@@ -16,4 +16,4 @@ for name in sys.argv[1:]:
     out[name] = r
     print(name, r["updates"], round(r["cos_linear_actor"], 3), [round(x, 2) for x in r["cos_linear_actor_per_actuator"]],
           round(r["magnitude_ratio"], 3), round(r["cos_per_sample"], 3), flush=True)
-json.dump(out, open("runs/rl4/check_all.json", "w"), indent=1)
+json.dump(out, open("runs/check_all.json", "w"), indent=1)
