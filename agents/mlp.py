@@ -10,6 +10,9 @@ File (``torch.save`` of a plain dict, loaded with ``weights_only=True``):
     {"format": "avcbench-actor-v1", "agent": "ddpg", "obs_dim": 200, "act_dim": 4,
      "hidden": [200, 200, 200], "activation": "tanh", "obs_scale": float, "action_scale_v": 2.0,
      "state_dict": {"net.0.weight": ..., ...}, "provenance": {"command": str, "seed": int, ...}}
+An actor trained on the internal-model observation (``agents.imc``) also carries
+``"observe": {"kind": "disturbance", "model": "fir"}``: its 200 inputs are the disturbance estimate's
+history, built with that design model; a file without the key observes the sensors.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import torch
 from torch import nn
 
 from agents.base import DRIVE_LIMIT_V, N_ACTUATORS, N_SENSORS, Controller
+from agents.imc import OBSERVE, DisturbanceObserver
 from plants.errors import BadInput
 
 HISTORY = 50
@@ -48,6 +52,8 @@ class ActorMLP(nn.Module):
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
         self.obs_scale = float(obs_scale)
         self.action_scale_v = float(action_scale_v)
+        self.observe = "sensors"        # or "disturbance": the internal-model observation (agents.imc)
+        self.observe_model: str | None = None   # the design model of that observation
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.ndim < 1 or obs.shape[-1] != self.obs_dim:
@@ -67,6 +73,8 @@ def save_actor(path: str | Path, actor: ActorMLP, agent: str, provenance: dict[s
         "state_dict": {k: v.detach().to(torch.float32).contiguous() for k, v in actor.state_dict().items()},
         "provenance": provenance,
     }
+    if actor.observe != "sensors":
+        payload["observe"] = {"kind": actor.observe, "model": actor.observe_model}
     buf = io.BytesIO()
     torch.save(payload, buf)
     atomic_write_bytes(path, buf.getvalue())
@@ -93,6 +101,12 @@ def load_actor(path: str | Path) -> tuple[ActorMLP, dict[str, Any]]:
         raise BadInput(f"{path}: actor weights do not match their declared shape ({str(exc).splitlines()[0][:160]})") from None
     if actor.obs_dim != OBS_DIM or actor.act_dim != N_ACTUATORS:
         raise BadInput(f"{path}: actor maps {actor.obs_dim} -> {actor.act_dim}, expected {OBS_DIM} -> {N_ACTUATORS}")
+    observe = payload.get("observe", {"kind": "sensors", "model": None})
+    if not isinstance(observe, dict) or observe.get("kind") not in OBSERVE or (
+            observe["kind"] != "sensors" and not isinstance(observe.get("model"), str)):
+        raise BadInput(f"{path}: unknown observation {observe!r} (expected one of {', '.join(OBSERVE)}, "
+                       f"with a design model for 'disturbance')")
+    actor.observe, actor.observe_model = observe["kind"], observe.get("model")
     actor.eval()
     meta = {k: v for k, v in payload.items() if k != "state_dict"}
     return actor, meta
@@ -109,7 +123,11 @@ def actor_hash(actor: ActorMLP) -> str:
 
 
 class ActorController(Controller):
-    """Runs a frozen actor: keeps the 50-sample sensor history (zeros at reset) and maps it to drives."""
+    """Runs a frozen actor: keeps the 50-sample sensor history (zeros at reset) and maps it to drives.
+
+    An actor that observes the disturbance estimate (``actor.observe == "disturbance"``) is given
+    that history instead, built with its own design model's taps and the drives it returned
+    (``agents.imc``)."""
 
     uses_reference = False
 
@@ -117,12 +135,23 @@ class ActorController(Controller):
         self.actor = actor.eval()
         self.name = name
         self._hist = np.zeros((1, HISTORY, N_SENSORS))
+        self._observer = None
+        if actor.observe == "disturbance":
+            from plants.registry import design_model_weights
+
+            self._observer = DisturbanceObserver(design_model_weights(actor.observe_model), 1)
+        self._last_u = np.zeros((1, N_ACTUATORS))
 
     def reset(self, batch_size: int) -> None:
         self._hist = np.zeros((batch_size, HISTORY, N_SENSORS))
+        self._last_u = np.zeros((batch_size, N_ACTUATORS))
+        if self._observer is not None:
+            self._observer.reset(batch_size)
 
     def observation(self) -> np.ndarray:
         """(B, 200) float32 observation in the layout above."""
+        if self._observer is not None:
+            return self._observer.observation()
         return self._hist.reshape(self._hist.shape[0], OBS_DIM).astype(np.float32)
 
     def step(self, sensors_v, reference_v=None):
@@ -132,6 +161,9 @@ class ActorController(Controller):
                            f"{OBS_DIM} values per row is built from them), got {tuple(sensors_v.shape)}")
         self._hist[:, 1:] = self._hist[:, :-1]
         self._hist[:, 0] = sensors_v
+        if self._observer is not None:
+            self._observer.push(sensors_v, self._last_u)   # y(n-1) answered u(n-1)
         with torch.no_grad():
             act = self.actor(torch.from_numpy(self.observation()))
+        self._last_u = np.clip(act.numpy().astype(np.float64), -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
         return act.numpy().astype(np.float64)

@@ -211,6 +211,11 @@ class OffPolicyConfig(CommonConfig):
     """Pass band of the exploration noise (the model is trusted in 50-60 Hz only)."""
     explore_white_v: float = 0.002
     """RMS (V) of an extra white exploration component (lets the critic see out-of-band actions)."""
+    observe: str = "sensors"
+    """What the actor (and the critic) observe: "sensors", the paper's state, or "disturbance": the
+    same 50 x 4 history of the disturbance estimate y - s^ * u, the training plant's FIR model
+    applied to the drives (internal model control, ``agents.imc``; FIR training plants only). On
+    its own model the loop is then open, so no stability shield applies."""
     cross_row_reward: bool = False
     """Common random numbers for the critic: store each row's reward less the mean reward, at the same
     step, of the other rows of its exciter group (needs ``exciter_groups`` with >= 2 rows per group).
@@ -218,6 +223,32 @@ class OffPolicyConfig(CommonConfig):
     reward while the drives are small) cancels; what is left depends on the row's drives, plus its
     mates' drives, which its action cannot change. The critic's action gradient is unchanged in
     expectation; its regression target loses the exciter's variance."""
+
+
+def make_observer(cfg: CommonConfig, actor: ActorMLP | None = None):
+    """The internal-model observer of ``cfg.observe == "disturbance"`` (None for "sensors"), with the
+    training plant's FIR taps; marks ``actor`` so that its file records what it observes."""
+    from agents.imc import OBSERVE, DisturbanceObserver
+
+    kind = getattr(cfg, "observe", "sensors")
+    if kind not in OBSERVE:
+        raise BadInput(f"observe must be one of {', '.join(map(repr, OBSERVE))}, got {kind!r}")
+    if kind == "sensors":
+        return None
+    if getattr(cfg, "loop_radius_max", 0.0):
+        raise BadInput("observe='disturbance' opens the loop on the training model: loop_radius_max does not apply")
+    try:
+        from plants.registry import make_plant
+
+        weights = make_plant(cfg.plant).weights
+        if weights.ndim != 3:
+            raise AttributeError
+    except AttributeError:
+        raise BadInput(f"observe='disturbance' needs one FIR training plant (its taps are the internal "
+                       f"model); {cfg.plant!r} is not one") from None
+    if actor is not None:
+        actor.observe, actor.observe_model = "disturbance", cfg.plant
+    return DisturbanceObserver(weights, cfg.num_envs)
 
 
 def leave_one_out(x: torch.Tensor, groups: int) -> torch.Tensor:
@@ -493,10 +524,20 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
     hist = torch.zeros(batch, OBS_DIM)
     yc = np.zeros((batch, n, 4))
     y = np.zeros((batch, 4))
+    u = np.zeros((batch, 4))
+    observer = None
+    if getattr(actor, "observe", "sensors") == "disturbance":
+        from agents.imc import DisturbanceObserver
+        from plants.registry import design_model_weights
+
+        observer = DisturbanceObserver(design_model_weights(actor.observe_model), batch)
     stable = True
     with torch.no_grad():
         for k in range(n):
-            hist = torch.cat([torch.from_numpy(y).float(), hist[:, :-4]], 1)
+            if observer is not None:
+                hist = torch.from_numpy(observer.push(y, u))
+            else:
+                hist = torch.cat([torch.from_numpy(y).float(), hist[:, :-4]], 1)
             u = actor(hist).numpy().astype(np.float64).clip(-2, 2)
             drive[:, k, 1:] = u
             y = p.step(drive[:, k])
@@ -1090,12 +1131,17 @@ class Collect:
     finished: list = field(default_factory=list)   # unscaled returns of finished episodes
     past_actions: bool = False                     # also record the last 50 applied drives
     past: torch.Tensor | None = None
+    observer: Any = None                           # agents.imc.DisturbanceObserver: observe d^, not y
 
     def start(self) -> None:
         self.td = self.env.reset()
         b = self.env.batch_size[0]
         self.ep_return = torch.zeros(b)
         self.past = torch.zeros(b, HISTORY * N_ACT)
+        if self.observer is not None:
+            self.observer.reset(b)
+            self.observer.reset_rows(np.arange(b), self.td.get("observation").numpy())
+            self.td.set("observation", torch.from_numpy(self.observer.observation()))
 
     def step(self, action: torch.Tensor):
         """Apply ``action`` (B, 4) V; returns the transition TensorDict (B,) with its ``next`` entry
@@ -1105,6 +1151,14 @@ class Collect:
         r = out.get(("next", "reward")).squeeze(-1)
         self.ep_return += r
         done = out.get(("next", "done")).squeeze(-1)
+        if self.observer is not None:
+            # the env's observations are views of its ring: replaced here, never written into
+            y_new = out.get(("next", "observation"))[:, :4].numpy()   # lag 0: y(n), answering the action
+            out.set(("next", "observation"), torch.from_numpy(self.observer.push(y_new, action.numpy())))
+            if bool(done.any()):
+                rows = done.nonzero().squeeze(-1).numpy()
+                self.observer.reset_rows(rows, self.td.get("observation")[done].numpy())
+            self.td.set("observation", torch.from_numpy(self.observer.observation()))
         if self.past_actions:
             nxt = torch.cat([action, self.past[:, :-N_ACT]], 1)
             out.set("past_actions", self.past)
@@ -1177,7 +1231,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     env = make_train_env(cfg)
     if resume:
         env.set_seed(cfg.seed + steps)
-    col = Collect(env, past_actions=bool(getattr(cfg, "critic_past_actions", False)))
+    col = Collect(env, past_actions=bool(getattr(cfg, "critic_past_actions", False)),
+                  observer=make_observer(cfg, actor))
     col.start()
     n_step = int(getattr(cfg, "n_step", 1))
     rb = make_replay_buffer(cfg.buffer_size, cfg.batch_size, n_step, cfg.gamma)
@@ -1212,6 +1267,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         with torch.random.fork_rng(devices=[]):   # a fresh module draws init weights: keep the run's RNG
             shipped = make_actor(cfg)
         shipped.load_state_dict(state if state is not None else actor.state_dict())
+        shipped.observe, shipped.observe_model = actor.observe, actor.observe_model
         warm = getattr(cfg, "critic_warmup_updates", 0)
         sel_upd = best.get("updates", 0) if state is not None else updates
         prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else
@@ -1280,7 +1336,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                     shield.enforce(updates)   # what is evaluated, and may be selected, is inside the bound
                 actor.eval()
                 ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
-                if cfg.eval_plant == "fir":
+                if cfg.eval_plant == "fir" and actor.observe == "sensors":
                     ev["loop"] = linear_loop_radius(actor)
                 if getattr(cfg, "select_plant", ""):
                     ev["select"] = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds,

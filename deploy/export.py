@@ -142,6 +142,9 @@ def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "av
     path = resolve_actor_path(controller)
     _refuse_stochastic(path)
     actor, meta = load_actor(path)
+    if actor.observe != "sensors":
+        raise BadInput(f"{path}: the actor observes the {actor.observe} estimate (internal model of "
+                       f"{actor.observe_model!r}); the C kernel takes the sensors only and carries no model")
     mlp_c.resolve_weights_dtype(actor, weights)  # refuse --weights f16 on an inexact actor before the slow part
     name = str(meta.get("agent", "actor"))
     description = (f"{name} actor MLP {actor.obs_dim} -> {' -> '.join(str(h) for h in actor.hidden)} -> "

@@ -53,7 +53,7 @@ def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_
     assert len(s.cells) == len(set(s.cells))
 
 
-@pytest.mark.parametrize("name", ["full", "robustness", "sim2real", "sim2real-rl", "dr", "pure-rl"])
+@pytest.mark.parametrize("name", ["full", "robustness", "sim2real", "sim2real-rl", "dr", "pure-rl", "pure-ddpg"])
 def test_the_other_shipped_suites_parse(name):
     s = load_suite(name)
     assert s.cells and s.name == name

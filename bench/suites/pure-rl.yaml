@@ -9,23 +9,15 @@
 # common random numbers: all 64 rows share one exciter realisation (`exciter_groups: 1`), each row's
 # advantage is taken against the mean of the other rows at the same step (`cross_row_baseline`), and
 # the small-signal loop (obs = 0) is shielded at radius 0.999 (chosen on seed 0 among 0.998 / 0.999 /
-# 0.9995; agents/policies/README.md, "Common random numbers"). The fourth (session 9) is the paper's
-# DDPG from the near-zero actor with common random numbers for its critic: each row's stored reward is
-# taken against the mean of the other rows' at the same step (`cross_row_reward`), with white
-# exploration, 50-step returns, a bilinear critic head that also sees the past drives, and the obs = 0
-# loop shielded at 0.999 by the tangent step; chosen on seed 1 among four shield / learning-rate
-# variants (agents/policies/README.md, "Common random numbers for DDPG's critic").
-#   avcbench bench pure-rl       (resumable; about 40 min with --jobs 2 on a 2-core VM)
+# 0.9995; agents/policies/README.md, "Common random numbers").
+#   avcbench bench pure-rl       (resumable; about 30 min with --jobs 2 on the 2-core Intel Xeon VM)
 description: >-
-  Pure RL on `fir`: PPO and DDPG from the near-zero actor (no teacher; PPO's defaults), 2,000,000 plant-steps x 3
+  Pure RL on `fir`: PPO from the near-zero actor (no teacher; PPO's defaults), 2,000,000 plant-steps x 3
   training seeds, the best periodic sim1 evaluation kept (model selection, exciter seeds 1000+);
   `ppo-shield@fir` adds the stability shield (the loop linearised at the rollout's observations must keep
   a spectral radius <= 0.998 on `fir`, else the step is shortened); `ppo-crn@fir` trains with common
   random numbers (one exciter realisation shared by the 64 rows, each row's advantage taken against the
-  other rows') and the obs = 0 loop shielded at 0.999; `ddpg-crn@fir` is the paper's DDPG from the
-  near-zero actor, 400,000 plant-steps, with the same common random numbers for its critic (each row's
-  reward taken against the other rows'), white exploration, 50-step returns, a bilinear critic head
-  that also sees the past drives, and the obs = 0 loop shielded at 0.999. Scored on `fir` (simulation) and on
+  other rows') and the obs = 0 loop shielded at 0.999. Scored on `fir` (simulation) and on
   `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine, 30 s after 5 s.
 
 require_all: false
@@ -41,21 +33,15 @@ define:
   ppo-crn@fir: {train: {agent: ppo, plant: fir, steps: 2000000, seeds: [0, 1, 2],
                 set: {threads: 1, eval_every_steps: 50000, exciter_groups: 1, cross_row_baseline: true,
                       loop_radius_max: 0.999, loop_shield: project, loop_check_every: 48}}}
-  ddpg-crn@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
-                 set: {threads: 1, eval_every_steps: 25000, gamma: 0.95, exciter_groups: 1,
-                       cross_row_reward: true, explore_white_v: 0.1, explore_sigma_init_v: 0,
-                       explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
-                       critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
-                       loop_radius_max: 0.999, loop_shield: tangent, loop_check_every: 20}}}
 
 grids:
-  - controllers: [none, ppo@fir, ppo-shield@fir, ppo-crn@fir, ddpg-crn@fir]
+  - controllers: [none, ppo@fir, ppo-shield@fir, ppo-crn@fir]
     plants: [fir, rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
 
 leaderboard:
-  title: "Pure RL (PPO and DDPG, no teacher) on fir and on the rig emulator (suite pure-rl)"
+  title: "Pure RL (PPO, no teacher) on fir and on the rig emulator (suite pure-rl)"
   page: pure-rl.md
   results: pure-rl.json
   figures: figures

@@ -1,0 +1,44 @@
+# Issue 5 / 8: the paper's DDPG from the near-zero actor (no teacher) on `fir`, with common random
+# numbers for its critic, and what its policies do on the rig emulator. All 64 training rows share one
+# exciter realisation (`exciter_groups: 1`) and each row's stored reward is taken against the mean of
+# the other rows' at the same step (`cross_row_reward`); white exploration (0.1 V), 50-step returns,
+# a bilinear critic head that also sees the past drives, a 2,000-update critic warm-up, and the
+# small-signal loop (obs = 0) shielded at radius 0.999 by the tangent step, checked every 20 updates
+# and before every periodic evaluation. The recipe was chosen on seed 1 among four shield /
+# learning-rate variants (agents/policies/README.md, "Common random numbers for DDPG's critic"). The
+# actor file keeps the best periodic sim1 evaluation (`select: sim1-worst-psd`, exciter seeds 1000+):
+# model selection on the test tones, reported as such. The PPO arms of the same study are the suite
+# `pure-rl` (leaderboard/pure-rl.md), same evaluation grid.
+#   avcbench bench pure-ddpg     (resumable; about 15 min with --jobs 2 on a 2-core VM)
+description: >-
+  Pure DDPG on `fir`: the paper's agent from the near-zero actor (no teacher), 400,000 plant-steps x 3
+  training seeds, with common random numbers for its critic (one exciter realisation shared by the 64
+  rows, each row's reward taken against the other rows'), white exploration, 50-step returns, a
+  bilinear critic head that also sees the past drives, and the obs = 0 loop shielded at 0.999; the
+  best periodic sim1 evaluation kept (model selection, exciter seeds 1000+). Scored on `fir`
+  (simulation) and on `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine, 30 s
+  after 5 s. Compare with the PPO arms of `pure-rl`.
+
+require_all: false
+
+evaluation: {seconds: 30, warmup: 5, model: fir}
+
+define:
+  ddpg-crn@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
+                 set: {threads: 1, eval_every_steps: 25000, gamma: 0.95, exciter_groups: 1,
+                       cross_row_reward: true, explore_white_v: 0.1, explore_sigma_init_v: 0,
+                       explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
+                       critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
+                       loop_radius_max: 0.999, loop_shield: tangent, loop_check_every: 20}}}
+
+grids:
+  - controllers: [none, ddpg-crn@fir]
+    plants: [fir, rig]
+    scenarios: [sim1, exp2, exp3, "tones:55"]
+    seeds: [0]
+
+leaderboard:
+  title: "Pure DDPG (no teacher, common random numbers for the critic) on fir and on the rig emulator (suite pure-ddpg)"
+  page: pure-ddpg.md
+  results: pure-ddpg.json
+  figures: figures
