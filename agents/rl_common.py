@@ -816,7 +816,7 @@ class StabilityShield:
 
 def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0.95, reward_scale: float = 1.0,
                           explore_v: float = 0.1, steps: int = 3000, batch: int = 64, seed: int = 777,
-                          past_actions: bool = False) -> dict:
+                          past_actions: bool = False, observe: str = "sensors") -> dict:
     """How well ``critic(obs, action[, past drives]) -> Q`` knows the action gradient on an FIR plant.
 
     Runs ``batch`` rows of ``plant`` (``fir`` or ``perturbed:TIER:SEED``) under the training exciter for
@@ -826,7 +826,9 @@ def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0
     samples, "cos_linear_actor": cosine of the two gradients projected on the observation
     (mean of g obs^T, (4, 200): the direction in which they move a linear actor's gain), per actuator
     "cos_linear_actor_per_actuator", and "magnitude_ratio" (critic / exact, RMS)}. 1 is perfect, 0 is
-    no information, < 0 points uphill."""
+    no information, < 0 points uphill. ``observe="disturbance"``: the critic (and the projection) is
+    given the internal-model observation (``agents.imc``, built with ``plant``'s own taps) instead of
+    the sensors; the exact gradient is the same."""
     from plants.envs import make_env
     from plants.registry import make_plant
 
@@ -834,13 +836,23 @@ def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0
     env = make_env(plant, batch_size=batch, scenario="noise", seed=seed, max_steps=10**9)
     rng = torch.Generator().manual_seed(seed)
     td = env.reset()
+    observer = None
+    if observe == "disturbance":
+        from agents.imc import DisturbanceObserver
+
+        observer = DisturbanceObserver(weights, batch)
+        observer.reset_rows(np.arange(batch), td.get("observation").numpy())
     past = torch.zeros(batch, HISTORY * N_ACT)
     obs, act, ys, pasts = [], [], [], []
     for _ in range(steps):
         u = explore_v * torch.randn(batch, N_ACT, generator=rng)
         td.set("action", u)
         out, td = env.step_and_maybe_reset(td)
-        obs.append(out.get("observation"))
+        if observer is not None:
+            obs.append(torch.from_numpy(observer.observation()))
+            observer.push(out.get(("next", "observation"))[:, :N_ACT].numpy(), u.numpy())
+        else:
+            obs.append(out.get("observation"))
         act.append(u)
         ys.append(out.get(("next", "observation"))[:, :N_ACT])
         pasts.append(past)

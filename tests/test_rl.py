@@ -68,8 +68,9 @@ def test_periodic_checkpoints_do_not_change_the_training(agent, tmp_path):
     used to be built by a fresh module whose initialisation drew from the run's RNG)."""
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    _, out_a, _ = _train(agent, tmp_path / "a", seed=3, checkpoint_every_s=0.0)
-    _, out_b, _ = _train(agent, tmp_path / "b", seed=3, checkpoint_every_s=1e9)
+    # 480 plant-steps: past the first updates (160) and the evaluation at 400, a checkpoint at every step
+    _, out_a, _ = _train(agent, tmp_path / "a", seed=3, checkpoint_every_s=0.0, total_steps=480)
+    _, out_b, _ = _train(agent, tmp_path / "b", seed=3, checkpoint_every_s=1e9, total_steps=480)
     a, _ = load_actor(C.actor_file_for(out_a))
     b, _ = load_actor(C.actor_file_for(out_b))
     assert actor_hash(a) == actor_hash(b)

@@ -63,6 +63,26 @@ def test_the_gradient_check_scores_a_critic_built_from_the_exact_gradient_near_o
     flat = C.critic_gradient_check(lambda o, a: o.sum(-1, keepdim=True) + 0 * a.sum(-1, keepdim=True),
                                    steps=200, batch=4)
     assert flat["cos_linear_actor"] == 0.0 and flat["magnitude_ratio"] == 0.0
+    # the internal-model observation: the same bilinear oracle fitted on d^ instead of y
+    from agents.imc import DisturbanceObserver
+
+    env = make_env("fir", batch_size=16, scenario="noise", seed=777, max_steps=10**9)
+    td = env.reset()
+    ob = DisturbanceObserver(w, 16)
+    obs, ys = [], []
+    for _ in range(1500):
+        u = 0.1 * torch.randn(16, 4, generator=gen)
+        td.set("action", u)
+        out, td = env.step_and_maybe_reset(td)
+        obs.append(torch.from_numpy(ob.observation()))
+        ys.append(out.get(("next", "observation"))[:, :4])
+        ob.push(ys[-1].numpy(), u.numpy())
+    g = C.exact_action_gradient(w, torch.stack(ys).double().numpy(), 0.95)
+    s = torch.stack(obs)[:g.shape[0]].double().numpy()
+    m_d = torch.from_numpy(np.linalg.lstsq(s.reshape(-1, 200), g.reshape(-1, 4), rcond=None)[0]).float()
+    imc = C.critic_gradient_check(lambda o, a: (a * (o @ m_d)).sum(-1, keepdim=True), steps=1500, batch=16,
+                                  seed=778, observe="disturbance")
+    assert imc["cos_linear_actor"] > 0.95 and 0.5 < imc["magnitude_ratio"] < 2.0
 
 
 def test_n_step_transitions_carry_the_discounted_reward_sum_and_the_observation_n_steps_on():

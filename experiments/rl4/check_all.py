@@ -11,7 +11,7 @@ for name in sys.argv[1:]:
     a["loss"].value_network_params["module"].to_module(a["critic"])
     ex = max(cfg.explore_white_v, cfg.explore_sigma_init_v)
     r = C.critic_gradient_check(a["critic"], gamma=cfg.gamma, reward_scale=ck["extra"]["reward_scale"], explore_v=ex,
-                                past_actions=cfg.critic_past_actions)
+                                past_actions=cfg.critic_past_actions, observe=getattr(cfg, "observe", "sensors"))
     r["updates"] = ck["extra"]["updates"]
     out[name] = r
     print(name, r["updates"], round(r["cos_linear_actor"], 3), [round(x, 2) for x in r["cos_linear_actor_per_actuator"]],
