@@ -113,12 +113,15 @@ def load_actor(path: str | Path) -> tuple[ActorMLP, dict[str, Any]]:
 
 
 def actor_hash(actor: ActorMLP) -> str:
-    """sha256 (hex, 16 chars) over the actor's float32 weights in state_dict order and its scales."""
+    """sha256 (hex, 16 chars) over the actor's float32 weights in state_dict order and its scales (and
+    its observation, when it is not the sensors: the same weights on another input are another actor)."""
     h = hashlib.sha256()
     for k, v in actor.state_dict().items():
         h.update(k.encode())
         h.update(v.detach().to(torch.float32).contiguous().numpy().tobytes())
     h.update(np.array([actor.obs_scale, actor.action_scale_v], dtype=np.float64).tobytes())
+    if actor.observe != "sensors":
+        h.update(f"observe={actor.observe}:{actor.observe_model}".encode())
     return h.hexdigest()[:16]
 
 

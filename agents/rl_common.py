@@ -237,6 +237,8 @@ def make_observer(cfg: CommonConfig, actor: ActorMLP | None = None):
         return None
     if getattr(cfg, "loop_radius_max", 0.0):
         raise BadInput("observe='disturbance' opens the loop on the training model: loop_radius_max does not apply")
+    if getattr(cfg, "bc_teacher", ""):
+        raise BadInput("observe='disturbance': the bc_teacher clone is fitted on the sensors' history, not on this one")
     try:
         from plants.registry import make_plant
 
@@ -329,6 +331,7 @@ def warm_start(cfg, resume: bool, log=None) -> tuple[dict | None, dict, float]:
     Pure RL (``bc_teacher`` = "") and resumed runs return (None, {}, 0)."""
     if not getattr(cfg, "bc_teacher", "") or resume:
         return None, {}, 0.0
+    make_observer(cfg)   # refuses a teacher for the internal-model observation before the cloning
     actor = make_actor(cfg)
     bc = behaviour_clone(actor, cfg, log)
     opts = getattr(cfg, "bc_teacher_options", {}) or {}

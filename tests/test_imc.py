@@ -75,6 +75,9 @@ def test_an_actor_file_records_what_it_observes_and_the_c_export_refuses_the_dis
     save_actor(tmp_path / "d.pt", actor, "ddpg", {})
     back, meta = load_actor(tmp_path / "d.pt")
     assert (back.observe, back.observe_model) == ("disturbance", "fir") and meta["observe"]["model"] == "fir"
+    from agents.mlp import actor_hash
+
+    assert actor_hash(back) == actor_hash(actor) != actor_hash(load_actor(tmp_path / "s.pt")[0])
     payload = torch.load(tmp_path / "d.pt", weights_only=True)
     payload["observe"] = {"kind": "accelerations"}
     torch.save(payload, tmp_path / "bad.pt")
@@ -91,7 +94,8 @@ def test_the_disturbance_observation_is_refused_without_an_fir_model_or_with_a_s
     from agents.ddpg import DDPGConfig
 
     for bad, match in ((dict(plant="ode"), "FIR training plant"), (dict(plant="perturbed:easy"), "FIR training plant"),
-                       (dict(loop_radius_max=0.999), "loop_radius_max"), (dict(observe="raw"), "observe must be")):
+                       (dict(loop_radius_max=0.999), "loop_radius_max"), (dict(observe="raw"), "observe must be"),
+                       (dict(bc_teacher="lqg"), "bc_teacher")):
         with pytest.raises(BadInput, match=match):
             C.make_observer(DDPGConfig(**{"observe": "disturbance", **bad}))
 
