@@ -86,7 +86,9 @@ class CommonConfig:
     seed: int = 0
     """Seeds torch, the env and the exploration noise."""
     gamma: float = 0.95
-    """Discount (the paper: 1; 0.95 spans ~one period of the 50-60 Hz band; --set gamma=1 for the paper's)."""
+    """Discount (the paper: 1, ``--set gamma=1``). 0.95 (a ~20-sample horizon) is every agent's default;
+    on `fir`, whose secondary paths carry most of their energy at lags 40-49, it turns the action
+    gradient uphill at 46-51 Hz and 0.99 does not (``discounted_path_alignment``; suite `pure-ddpg`)."""
     obs_scale: float = 10.0
     """Observation scale applied first in the actor and critic (V -> ~unit)."""
     reward_scale: float | str = "auto"
@@ -588,6 +590,25 @@ def exact_action_gradient(weights: np.ndarray, sensors_v: np.ndarray, gamma: flo
     for k in range(n_taps):
         out += (gamma ** k) * np.einsum("oa,nbo->nba", g[:, :, k], sensors_v[k:k + t])
     return -2.0 * out
+
+
+def discounted_path_alignment(weights: np.ndarray, gamma: float, freqs_hz, fs_hz: float = 1000.0) -> np.ndarray:
+    """How well the discounted return's action gradient keeps the phase of the true one, per frequency.
+
+    A critic with discount gamma learns the secondary paths as S_gamma(f) = sum_k gamma^k G_k e^{-j2pi f k/fs}
+    (``exact_action_gradient``), where the mean-square vibration sees S(f) (gamma = 1). A gradient step
+    lowers the vibration at f only if every eigenvalue of S_gamma(f)^H S(f) has a positive real part
+    (the FxLMS convergence condition). ``weights`` (4, 5, N) V/V (input 0 = exciter), ``freqs_hz`` (F,).
+    Returns (F,) the worst eigenvalue's cos(angle): 1 = no bias, < 0 = the step raises the vibration
+    at that frequency."""
+    g = np.asarray(weights, dtype=np.float64)[:, 1:, :]
+    k = np.arange(g.shape[-1])
+    out = []
+    for f in np.atleast_1d(np.asarray(freqs_hz, dtype=np.float64)):
+        z = np.exp(-2j * np.pi * f / fs_hz * k)
+        ev = np.linalg.eigvals(((g * gamma ** k) * z).sum(-1).conj().T @ (g * z).sum(-1))
+        out.append(float(np.min(ev.real / np.maximum(np.abs(ev), 1e-300))))
+    return np.array(out)
 
 
 def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0, weights=None,

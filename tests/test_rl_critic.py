@@ -209,3 +209,30 @@ def test_the_projecting_shield_keeps_the_largest_part_of_the_step_that_stays_ins
     assert opt.param_groups[0]["lr"] == 1e-3 and shield.rollbacks == 1
     with pytest.raises(BadInput, match="loop_shield"):
         StabilityShield(actor, opt, DDPGConfig(plant="fir", loop_radius_max=0.99, loop_shield="clip"))
+
+
+def test_the_path_alignment_of_a_diagonal_plant_is_the_cosine_of_the_discounted_phase_error():
+    # G_k = g_k I: S_gamma^H S = conj(s_gamma) s I, so the cosine is cos(arg s - arg s_gamma) (freqz oracle)
+    from scipy.signal import freqz
+
+    rng = np.random.default_rng(3)
+    g = rng.standard_normal(50) * np.linspace(0.2, 1.0, 50)
+    w = np.zeros((4, 5, 50))
+    for i in range(4):
+        w[i, 1 + i] = g
+    f = np.array([45.0, 55.0, 70.0])
+    for gamma in (0.9, 0.97, 1.0):
+        _, s = freqz(g, worN=f, fs=1000.0)
+        _, s_g = freqz(g * gamma ** np.arange(50), worN=f, fs=1000.0)
+        assert C.discounted_path_alignment(w, gamma, f) == pytest.approx(np.cos(np.angle(s) - np.angle(s_g)), abs=1e-9)
+
+
+def test_a_discount_of_095_turns_the_gradient_uphill_at_the_lower_band_edge_of_fir_and_099_does_not():
+    # fir's secondary paths carry most of their energy at lags 40-49, where 0.95^k is 0.08-0.13: the
+    # discounted critic's phase is then wrong by more than 90 degrees at 48-50 Hz (where the pure-DDPG
+    # runs at gamma 0.95 drove a loop pole to the unit circle)
+    w = load_fir_plant().weights
+    edge = np.array([48.0, 49.0, 50.0])
+    assert np.all(C.discounted_path_alignment(w, 0.95, edge) < 0)
+    assert np.all(C.discounted_path_alignment(w, 0.99, np.arange(46.0, 63.0)) > 0.75)
+    assert C.discounted_path_alignment(w, 1.0, np.arange(46.0, 63.0)) == pytest.approx(1.0, abs=1e-9)
