@@ -88,7 +88,7 @@ class CommonConfig:
     gamma: float = 0.95
     """Discount (the paper: 1, ``--set gamma=1``). 0.95 (a ~20-sample horizon) is every agent's default;
     on `fir`, whose secondary paths carry most of their energy at lags 40-49, it turns the action
-    gradient uphill at 46-51 Hz and 0.99 does not (``discounted_path_alignment``; suite `pure-ddpg`)."""
+    gradient uphill at 46-50 Hz and 0.99 does not (``discounted_path_alignment``; suite `pure-ddpg`)."""
     obs_scale: float = 10.0
     """Observation scale applied first in the actor and critic (V -> ~unit)."""
     reward_scale: float | str = "auto"

@@ -33,7 +33,7 @@ define:
                        critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
                        loop_radius_max: 0.999, loop_shield: tangent, loop_check_every: 20}}}
   # the same recipe with one change, the discount 0.95 -> 0.99: fir's secondary paths carry most of their
-  # energy at lags 40-49, and 0.95^k there turns the discounted gradient uphill at 46-51 Hz
+  # energy at lags 40-49, and 0.95^k there turns the discounted gradient uphill at 46-50 Hz
   # (experiments/rl10/discount_bias.py; agents/policies/README.md, "The discount")
   ddpg-crn-g99@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
                  set: {threads: 1, eval_every_steps: 25000, gamma: 0.99, exciter_groups: 1,
