@@ -71,7 +71,9 @@ class CommonConfig:
     state cleared and its lr halved, for agents with an actor optimizer of their own) or "project" (the
     largest fraction 1/2..1/16 of the step that stays inside, else none; lr kept) or "tangent" (the step
     less its component along the gradient of the excess of the loop's poles beyond radius - 0.002, the
-    part that moved them outwards; then as "project" if still outside; obs = 0 only)."""
+    part that moved them outwards; then as "project" if still outside; obs = 0 only) or "tangent-each" (as
+    "tangent", but against each such pole's own modulus gradient: the step keeps no component that moves
+    any of them outwards, where "tangent" only removes the outward part of their summed excess)."""
     loop_linearise_at: str = "zero"
     """Where the shield linearises the actor: "zero" (obs = 0: the small-signal loop) or "visited" (the
     mean Jacobian over 256 observations of the latest rollout: the loop around the operating point the
@@ -91,6 +93,11 @@ class CommonConfig:
     gradient uphill at 46-50 Hz and 0.99 does not (``discounted_path_alignment``; suite `pure-ddpg`)."""
     obs_scale: float = 10.0
     """Observation scale applied first in the actor and critic (V -> ~unit)."""
+    actor_obs_scale: float = 0.0
+    """The actor's own observation scale (0: ``obs_scale``). At 10 the sensors' ~0.1 V reach the first
+    tanh layer at ~1, where it compresses: the trained recipe's actor has 2/3 of its small-signal gain at
+    the observations the exciter holds, so the loop the critic sees and the small-signal loop the shield
+    checks differ (``experiments/rl11/critic_direction.py``). At 1 the actor stays near-linear."""
     reward_scale: float | str = "auto"
     """Reward multiplier; "auto": 1 / (uncontrolled mean squared sensor sum under the training exciter)."""
     hidden: tuple = (200, 200, 200)
@@ -186,6 +193,17 @@ class OffPolicyConfig(CommonConfig):
     """Target-network soft-update rate (SoftUpdate)."""
     critic_bilinear: bool = False
     """Add a bilinear head a^T W obs to the critic's MLP (W starts at zero)."""
+    critic_quadratic: bool = False
+    """Add a quadratic head a^T W [obs, past drives, a] to the critic's MLP instead (W starts at zero;
+    past drives with ``critic_past_actions``): the whole action-dependent part of a linear plant's
+    quadratic Q, so dQ/da is linear in the loop state. Without it the dependence on the past drives
+    must come from the tanh MLP's curvature; in the closed loop the drives are correlated with the
+    sensors' history, and a critic that cannot carry them misreads their part."""
+    critic_head_scale: float = 1.0
+    """Factor on both inputs of the bilinear or quadratic head (the head's features grow by its
+    square). Adam moves a weight by about the learning rate per step, so a head whose features are
+    small (drives / 2 V, ~0.05) needs thousands of steps to reach the curvature of the true Q (measured:
+    ``experiments/rl11/critic_direction.py``); a larger scale makes the needed weights small."""
     critic_past_actions: bool = False
     """Asymmetric actor-critic: the critic(s) also see the last 50 applied drives (200 values, newest
     first), which with the sensor history make the FIR plant's state observable; the actor keeps the
@@ -346,7 +364,7 @@ def make_actor(cfg: CommonConfig, init_state: dict | None = None) -> ActorMLP:
     """The deterministic actor every agent ships (agents.mlp.ActorMLP). Its last layer starts 100x
     smaller than PyTorch's default and with zero bias: a random constant offset of ~1 V would meet
     the FIR model's 6-21 V/V gain near DC and swamp the first episodes."""
-    actor = ActorMLP(hidden=tuple(cfg.hidden), obs_scale=cfg.obs_scale)
+    actor = ActorMLP(hidden=tuple(cfg.hidden), obs_scale=float(getattr(cfg, "actor_obs_scale", 0.0)) or cfg.obs_scale)
     with torch.no_grad():
         actor.net[-1].weight.mul_(0.01)
         for name, p in actor.named_parameters():
@@ -379,11 +397,17 @@ class CriticMLP(nn.Module):
     [obs*obs_scale, action/2, past drives/2]; ``past_actions`` adds the third input (asymmetric critic)."""
 
     def __init__(self, hidden=(200, 200, 200), obs_scale: float = 10.0, action_scale_v: float = 2.0,
-                 past_actions: bool = False, bilinear: bool = False):
+                 past_actions: bool = False, bilinear: bool = False, quadratic: bool = False,
+                 head_scale: float = 1.0):
         super().__init__()
-        # optional bilinear head a^T W obs: the part of Q through which a linear plant's action gradient runs
-        self.bilinear = nn.Bilinear(N_ACT, OBS_DIM, 1, bias=False) if bilinear else None
-        if bilinear:
+        # optional bilinear head a^T W obs (``quadratic``: a^T W [obs, past, a]): the part of Q through
+        # which a linear plant's action gradient runs
+        if bilinear and quadratic:
+            raise BadInput("critic_bilinear and critic_quadratic are alternatives: set one")
+        width = OBS_DIM + ((HISTORY * N_ACT if past_actions else 0) + N_ACT if quadratic else 0)
+        self.quadratic, self.head_scale = bool(quadratic), float(head_scale)
+        self.bilinear = nn.Bilinear(N_ACT, width, 1, bias=False) if (bilinear or quadratic) else None
+        if self.bilinear is not None:
             nn.init.zeros_(self.bilinear.weight)
         layers: list[nn.Module] = []
         last = OBS_DIM + N_ACT + (HISTORY * N_ACT if past_actions else 0)
@@ -396,9 +420,13 @@ class CriticMLP(nn.Module):
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor, *past: torch.Tensor) -> torch.Tensor:
         obs, act = observation * self.obs_scale, action / self.action_scale_v
-        q = self.net(torch.cat([obs, act] + [p / self.action_scale_v for p in past], -1))
-        if self.bilinear is not None:
-            q = q + self.bilinear(act, obs)
+        scaled_past = [p / self.action_scale_v for p in past]
+        q = self.net(torch.cat([obs, act] + scaled_past, -1))
+        hs = self.head_scale
+        if self.quadratic:
+            q = q + self.bilinear(act * hs, torch.cat([obs] + scaled_past + [act], -1) * hs)
+        elif self.bilinear is not None:
+            q = q + self.bilinear(act * hs, obs * hs)
         return q
 
 
@@ -409,7 +437,9 @@ def critic_in_keys(cfg) -> list:
 
 def make_critic(cfg) -> CriticMLP:
     return CriticMLP(cfg.hidden, cfg.obs_scale, past_actions=bool(getattr(cfg, "critic_past_actions", False)),
-                     bilinear=bool(getattr(cfg, "critic_bilinear", False)))
+                     bilinear=bool(getattr(cfg, "critic_bilinear", False)),
+                     quadratic=bool(getattr(cfg, "critic_quadratic", False)),
+                     head_scale=float(getattr(cfg, "critic_head_scale", 1.0)))
 
 
 class ValueMLP(nn.Module):
@@ -702,6 +732,23 @@ class LoopRestore:
                 g = {p: gi.to(p.dtype) for p, gi in zip(params, gs) if gi is not None}
         return float(pen.detach()), float(mod.detach().max()), g
 
+    def pole_gradients(self, actor: ActorMLP) -> list:
+        """[{parameter: d|p|/dparameter}] for each loop pole p above the radius (a complex pair once)."""
+        params = [p for p in actor.parameters() if p.requires_grad]
+        with torch.enable_grad():
+            jac = torch.autograd.functional.jacobian(actor, torch.zeros(OBS_DIM), create_graph=True).double()
+            m = self.m0.clone()
+            m[:N_ACT, :OBS_DIM] = self.g0 @ jac
+            m[OBS_DIM:OBS_DIM + N_ACT, :OBS_DIM] = jac
+            ev = torch.linalg.eigvals(m)
+            mods, imag = ev.detach().abs(), ev.detach().imag
+            picks = [i for i in range(len(ev)) if float(mods[i]) > self.radius and float(imag[i]) >= 0]
+            out = []
+            for n, i in enumerate(picks):
+                gs = torch.autograd.grad(ev[i].abs(), params, allow_unused=True, retain_graph=n < len(picks) - 1)
+                out.append({p: gi.to(p.dtype) for p, gi in zip(params, gs) if gi is not None})
+        return out
+
     def restore(self, actor: ActorMLP) -> tuple[float, float]:
         """Step ``actor`` in place until no pole is beyond ``radius`` (or ``max_steps``); returns the
         largest pole radius (before, after)."""
@@ -735,6 +782,8 @@ class LoopRestore:
 
 
 LINEARISE_AT = ("zero", "visited", "zero+visited")
+SHIELDS = ("rollback", "project", "tangent", "tangent-each")
+"""What the stability shield does to a step that crosses the bound (``loop_shield``)."""
 """Where the stability shield linearises the actor: at obs = 0 (the small-signal loop), at the mean
 Jacobian over the latest rollout's observations (PPO), or both, keeping the worse radius."""
 
@@ -746,10 +795,10 @@ class StabilityShield:
     def __init__(self, actor: ActorMLP, opt_actor, cfg, log=None):
         from plants.registry import design_model_weights
 
-        if getattr(cfg, "loop_shield", "rollback") not in ("rollback", "project", "tangent"):
-            raise BadInput(f"loop_shield must be 'rollback', 'project' or 'tangent', got {cfg.loop_shield!r}")
-        if cfg.loop_shield == "tangent" and getattr(cfg, "loop_linearise_at", "zero") != "zero":
-            raise BadInput("loop_shield='tangent' linearises at obs = 0 (loop_linearise_at='zero')")
+        if getattr(cfg, "loop_shield", "rollback") not in SHIELDS:
+            raise BadInput(f"loop_shield must be one of {', '.join(map(repr, SHIELDS))}, got {cfg.loop_shield!r}")
+        if cfg.loop_shield.startswith("tangent") and getattr(cfg, "loop_linearise_at", "zero") != "zero":
+            raise BadInput(f"loop_shield={cfg.loop_shield!r} linearises at obs = 0 (loop_linearise_at='zero')")
         try:
             self.weights = design_model_weights(cfg.plant)
         except Exception as exc:
@@ -789,27 +838,33 @@ class StabilityShield:
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
             return
         self.rollbacks += 1
-        if cfg.loop_shield == "tangent":
+        if cfg.loop_shield.startswith("tangent"):
             # drop the step's component along the gradient of the near-boundary poles' excess (the part
             # that moved them outwards) and keep the rest; then halve as "project" does if still outside
             if self.tangent is None:
                 self.tangent = LoopRestore(cfg.plant, min(max(1e-6, cfg.loop_radius_max - 0.002), 1 - 1e-6), weights=self.weights)
-            _, _, grad = self.tangent.penalty(self.actor, grad=True)
             params = dict(self.actor.named_parameters())
             step = {k: v.detach().clone() - self.safe[k] for k, v in self.actor.state_dict().items()}
+            if cfg.loop_shield == "tangent":
+                grads = [self.tangent.penalty(self.actor, grad=True)[2]]
+            else:
+                grads = self.tangent.pole_gradients(self.actor)
             # only what the optimiser moved (untrained biases, a frozen layer stay where they are)
-            g = {k: grad[params[k]] for k in step if k in params and params[k] in grad and bool(step[k].any())}
-            dot = sum(float((step[k] * g[k]).sum()) for k in g)
-            norm2 = sum(float(g[k].pow(2).sum()) for k in g)
-            if dot > 0 and norm2 > 0:
-                for k in g:
-                    step[k] = step[k] - (dot / norm2) * g[k]
+            gs = [{k: grad[params[k]] for k in step if k in params and params[k] in grad and bool(step[k].any())}
+                  for grad in grads]
+            for _ in range(4 if len(gs) > 1 else 1):       # alternating projections onto {g_i . step <= 0}
+                for g in gs:
+                    dot = sum(float((step[k] * g[k]).sum()) for k in g)
+                    norm2 = sum(float(g[k].pow(2).sum()) for k in g)
+                    if dot > 0 and norm2 > 0:
+                        for k in g:
+                            step[k] = step[k] - (dot / norm2) * g[k]
             with torch.no_grad():
                 self.actor.load_state_dict({k: self.safe[k] + step[k] for k in step})
             if self._radius() <= cfg.loop_radius_max:
                 self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
                 return
-        if cfg.loop_shield in ("project", "tangent"):
+        if cfg.loop_shield in ("project", "tangent", "tangent-each"):
             # the largest fraction 2^-j (j = 1..4) of the step since the last accepted weights that keeps
             # the loop inside, else the accepted weights themselves; the learning rate is kept
             step = {k: v.detach().clone() - self.safe[k] for k, v in self.actor.state_dict().items()}
@@ -1231,7 +1286,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
 
     ``parts``: {"actor": ActorMLP (the deterministic actor that ships), "behaviour": obs (B,200) ->
     action (B,4) V (exploration included; no grad), "modules": {name: module/optimizer to checkpoint},
-    "noise": BandNoise or None}. ``update(batch)`` does one gradient step and returns float losses
+    "noise": BandNoise or None, "update_count": [int], the counter ``update`` keeps (set to the
+    checkpoint's count on resume)}. ``update(batch)`` does one gradient step and returns float losses
     {"actor": .., "critic": ..}. Writes ``out`` (training checkpoint), the actor file beside it
     (``actor_file_for(out)``) and the learning curve (CSV, PNG). Returns a summary dict."""
     from agents.mlp import save_actor
@@ -1261,6 +1317,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         if noise is not None:
             noise.load_state_dict(ex["noise"])
         torch.set_rng_state(ex["torch_rng"])
+        if "update_count" in parts:   # the agent's own counter: the warm-up and TD3's delay go on, not restart
+            parts["update_count"][0] = updates
         log(f"resumed {out} at {steps} plant-steps (the replay buffer starts empty again)")
     if scale is None:
         scale = resolve_reward_scale(cfg)

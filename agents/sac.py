@@ -120,7 +120,7 @@ def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_qvalue"].detach())}
 
-    parts = {"pre_wall_s": pre_wall_s, "provenance": prov_extra, "actor": a["actor"], "behaviour": behaviour, "noise": None,
+    parts = {"pre_wall_s": pre_wall_s, "provenance": prov_extra, "update_count": n_upd, "actor": a["actor"], "behaviour": behaviour, "noise": None,
              "modules": {"loss": loss, "opt_actor": a["opt_actor"], "opt_critic": a["opt_critic"],
                          "opt_alpha": a["opt_alpha"]}}
     return C.run_off_policy(AGENT, cfg, parts, update, out, resume=resume, progress=progress, log=log, rerun=rerun)

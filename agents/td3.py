@@ -103,6 +103,6 @@ def train(cfg: TD3Config, out, resume: bool = False, progress: bool = True, log=
             last_actor_loss[0] = float(td_a.detach())
         return {"actor": last_actor_loss[0], "critic": float(td["loss_qvalue"].detach())}
 
-    parts = {"pre_wall_s": pre_wall_s, "provenance": prov_extra, "actor": actor, "behaviour": behaviour, "noise": noise,
+    parts = {"pre_wall_s": pre_wall_s, "provenance": prov_extra, "update_count": n_upd, "actor": actor, "behaviour": behaviour, "noise": noise,
              "modules": {"loss": loss, "opt_actor": a["opt_actor"], "opt_critic": a["opt_critic"]}}
     return C.run_off_policy(AGENT, cfg, parts, update, out, resume=resume, progress=progress, log=log, rerun=rerun)

@@ -93,6 +93,24 @@ def test_checkpoint_round_trips_and_resume_continues(tmp_path):
     assert res2["plant_steps"] >= 1200
 
 
+@pytest.mark.parametrize("agent", ["ddpg", "td3", "sac"])
+def test_a_resumed_run_does_not_freeze_the_actor_for_a_second_critic_warm_up(agent, tmp_path):
+    """The actor waits ``critic_warmup_updates`` updates once per run, not once per resume: 800 steps
+    (8 rows, updates from step 160) give 80 updates, past the warm-up of 10; a resume that restarted
+    the count would keep the actor frozen through its next 10 updates (80 steps)."""
+    import importlib
+
+    mod = importlib.import_module(f"agents.{agent}")
+    _, out, cfg = _train(agent, tmp_path, select="final")
+    ck = C.load_checkpoint(out, agent)
+    assert ck["extra"]["updates"] > cfg.critic_warmup_updates
+    before, _ = load_actor(C.actor_file_for(out))
+    mod.train(type(cfg)(**{**ck["config"], "total_steps": 880}), out, resume=True, progress=False)
+    after, _ = load_actor(C.actor_file_for(out))
+    assert C.load_checkpoint(out, agent)["extra"]["updates"] <= ck["extra"]["updates"] + cfg.critic_warmup_updates
+    assert actor_hash(before) != actor_hash(after)
+
+
 @pytest.mark.parametrize("agent", ["ddpg", "ppo"])
 def test_a_resumed_run_keeps_the_evaluation_schedule_of_an_uninterrupted_one(agent, tmp_path):
     """Evaluations fall due at the first step count >= k * eval_every_steps, resumed or not (the
@@ -148,6 +166,25 @@ def test_train_command_refuses_an_unknown_agent_with_exit_status_2():
     p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "a2c", "--plant", "fir"], cwd=ROOT,
                        capture_output=True, text=True)
     assert p.returncode == 2 and "unknown agent 'a2c'" in p.stderr
+
+
+def test_train_command_refuses_a_resume_that_asks_for_another_config(tmp_path):
+    """--resume continues the checkpoint's config: a --set, --plant or --seed that differs from it is
+    refused (exit 2, the checkpoint untouched) rather than dropped; one that matches is accepted."""
+    _, out, cfg = _train("ddpg", tmp_path)
+    before = out.read_bytes()
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "bench.cli", "train", "ddpg", "--out", str(out), "--resume",
+                               "--quiet", *args], cwd=ROOT, capture_output=True, text=True)
+
+    for args, what in ((["--set", "gamma=0.5"], "gamma=0.5"), (["--plant", "ode"], "plant='ode'"),
+                       (["--seed", "7"], "seed=7")):
+        p = run(*args)
+        assert p.returncode == 2 and what in p.stderr and "own config" in p.stderr, (args, p.stderr)
+        assert len(p.stderr.strip().splitlines()) == 1 and out.read_bytes() == before
+    p = run("--set", f"gamma={cfg.gamma}", "--seed", str(cfg.seed), "--steps", str(cfg.total_steps))
+    assert p.returncode == 0, p.stderr
 
 
 def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
@@ -454,7 +491,7 @@ def test_the_tangent_shield_keeps_the_part_of_a_step_that_does_not_push_the_loop
     side -= (side * out).sum() * out
     side /= side.norm()
     kept = {}
-    for mode in ("tangent", "project"):
+    for mode in ("tangent", "tangent-each", "project"):
         a = C.make_actor(C.CommonConfig())
         a.load_state_dict(actor.state_dict())
         shield = C.StabilityShield(a, None, PPOConfig(loop_radius_max=bound, loop_shield=mode), log=lambda m: None)
@@ -467,3 +504,23 @@ def test_the_tangent_shield_keeps_the_part_of_a_step_that_does_not_push_the_loop
         kept[mode] = float((moved * side).sum() / (0.05 * w.norm()))
         assert torch.count_nonzero(a.net[0].bias) == 0
     assert kept["tangent"] > 0.9 and kept["tangent"] > kept["project"] + 0.3, kept
+    assert kept["tangent-each"] > 0.9, kept
+
+
+def test_each_pole_gradient_is_the_derivative_of_that_poles_modulus():
+    """LoopRestore.pole_gradients (the "tangent-each" shield): one gradient per pole above the radius,
+    each the first-order change of the largest pole's modulus along it (finite differences)."""
+    torch.manual_seed(0)
+    actor = C.make_actor(C.CommonConfig())
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(10)
+    r0 = C.linear_loop_radius(actor)["radius"]
+    grads = C.LoopRestore("fir", r0 - 1e-6).pole_gradients(actor)
+    assert len(grads) == 1                    # the largest pole (a complex pair counted once)
+    wp = actor.net[-1].weight
+    g = grads[0][wp]
+    eps = 1e-4 / float(g.norm())
+    with torch.no_grad():
+        wp += eps * g
+    r1 = C.linear_loop_radius(actor)["radius"]
+    assert r1 - r0 == pytest.approx(eps * float(g.pow(2).sum()), rel=0.05)

@@ -120,6 +120,29 @@ def test_ddpg_trains_with_n_step_returns_a_bilinear_critic_past_drives_and_an_ef
     assert torch.all(critic.bilinear.weight == 0)   # the head starts silent
 
 
+def test_the_quadratic_critic_head_carries_the_past_drives_and_the_curvature_in_the_action():
+    # a linear plant's Q is quadratic: dQ/da = N_y obs + N_u past + 2 R a. The bilinear head a^T W obs
+    # has no past-drive and no a-a term; the quadratic head a^T W [obs, past, a] has both.
+    from plants.errors import BadInput
+
+    with pytest.raises(BadInput, match="alternatives"):
+        C.CriticMLP(bilinear=True, quadratic=True)
+    critic = C.CriticMLP(hidden=(8,), past_actions=True, quadratic=True)
+    assert critic.bilinear.in2_features == 200 + 200 + 4 and torch.all(critic.bilinear.weight == 0)
+    torch.nn.init.zeros_(critic.net[-1].weight)           # silence the MLP: Q is the head alone
+    torch.manual_seed(0)
+    with torch.no_grad():
+        critic.bilinear.weight.normal_()
+    obs, past = 0.1 * torch.randn(200), 0.3 * torch.randn(200)
+    a = 0.2 * torch.randn(4)
+    hess = torch.autograd.functional.hessian(lambda x: critic(obs, x, past).squeeze(), a)
+    w_aa = critic.bilinear.weight[0, :, 400:] / 4.0       # a/2 on both sides
+    assert torch.allclose(hess, w_aa + w_aa.T, atol=1e-5) and hess.abs().max() > 0.1
+    g1 = torch.autograd.functional.jacobian(lambda x: critic(obs, x, past).squeeze(), a)
+    g2 = torch.autograd.functional.jacobian(lambda x: critic(obs, x, 2 * past).squeeze(), a)
+    assert (g1 - g2).abs().max() > 0.1                    # the gradient depends on the past drives
+
+
 def test_past_drives_are_recorded_newest_first_and_cleared_at_a_reset():
     from plants.envs import make_env
 
@@ -236,3 +259,19 @@ def test_a_discount_of_095_turns_the_gradient_uphill_at_the_lower_band_edge_of_f
     assert np.all(C.discounted_path_alignment(w, 0.95, edge) < 0)
     assert np.all(C.discounted_path_alignment(w, 0.99, np.arange(46.0, 63.0)) > 0.75)
     assert C.discounted_path_alignment(w, 1.0, np.arange(46.0, 63.0)) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_the_actor_can_see_the_sensors_at_its_own_scale_while_the_critic_keeps_obs_scale(tmp_path):
+    # at obs_scale 10 the sensors' ~0.1 V reach the actor's first tanh layer at ~1, where it compresses;
+    # actor_obs_scale = 1 keeps the actor near-linear there without shrinking the critic's inputs
+    from agents.ddpg import DDPGConfig
+    from agents.mlp import load_actor, save_actor
+
+    cfg = DDPGConfig(actor_obs_scale=1.0, hidden=(16,))
+    actor, critic = C.make_actor(cfg), C.make_critic(cfg)
+    assert actor.obs_scale == 1.0 and critic.obs_scale == 10.0
+    assert C.make_actor(DDPGConfig(hidden=(16,))).obs_scale == 10.0          # 0: the shared obs_scale
+    save_actor(tmp_path / "a.pt", actor, "ddpg", {"command": "test"})
+    back, _ = load_actor(tmp_path / "a.pt")
+    obs = 0.1 * torch.randn(8, 200)
+    assert back.obs_scale == 1.0 and torch.allclose(back(obs), actor(obs))

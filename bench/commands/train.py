@@ -4,7 +4,9 @@
 Trains ddpg, td3, sac or ppo (agents/NAME.py) on a plant. Writes the training checkpoint CKPT (config,
 networks, optimizers, counters), the actor file beside it (CKPT with suffix .pt: what
 ``avcbench evaluate PATH`` runs) and the learning curve (.curve.csv, .curve.png). Progress bar on
-stderr. Checkpoints are written atomically: Ctrl-C leaves the last complete one."""
+stderr. Checkpoints are written atomically: Ctrl-C leaves the last complete one. ``--resume`` continues
+CKPT under its own config (only --steps and --max-minutes may change; another --set, --plant or --seed is
+refused)."""
 from __future__ import annotations
 
 import click
@@ -48,6 +50,7 @@ def _parse_sets(cls, sets) -> dict:
 @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
 def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_file, quiet, as_json):
     """Train an RL agent (ddpg, td3, sac, ppo) on a plant."""
+    import dataclasses
     import importlib
     from pathlib import Path
 
@@ -62,8 +65,8 @@ def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_fil
     mod_name, cls_name = AGENTS[agent]
     mod = importlib.import_module(mod_name)
     cls = getattr(mod, cls_name)
-    kw = _parse_sets(cls, sets)
-    kw.update(plant=plant, seed=seed)
+    set_kw = _parse_sets(cls, sets)
+    kw = dict(set_kw, plant=plant, seed=seed)
     if steps is not None:
         kw["total_steps"] = steps
     if max_minutes is not None:
@@ -76,6 +79,17 @@ def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_fil
         saved = dict(ck["config"])
         saved.update({k: v for k, v in kw.items() if k in ("total_steps", "max_wall_s")})
         cfg = config_from_dict(cls, saved, where=str(out))
+        # a resumed run continues the checkpoint's own config: a different value asked for here would
+        # otherwise be dropped without a word, or give a run that no single config describes
+        ctx = click.get_current_context()
+        asked = dict(set_kw, **{k: kw[k] for k in ("plant", "seed")
+                                if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE})
+        wanted = dataclasses.asdict(config_from_dict(cls, {**saved, **asked}, where="--set"))
+        differ = [f"{k}={asked[k]!r} (checkpoint: {getattr(cfg, k)!r})" for k in asked
+                  if wanted[k] != dataclasses.asdict(cfg)[k]]
+        if differ:
+            raise BadInput(f"--resume continues {out} with its own config, and {'; '.join(differ)} differs: "
+                           "leave it out, or train a new --out")
     else:
         cfg = cls(**kw)
     info(f"training {agent} on {plant}, seed {seed} -> {out}")

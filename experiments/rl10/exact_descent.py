@@ -12,10 +12,15 @@ with G the secondary paths and X the exciter's path (the model's taps). Descent:
 spectral radius (`linear_loop_matrix`) would exceed ``RADIUS_MAX``; then a tangent step (the gradient
 less its components along the moduli of every pole within 0.005 of the bound, then halved up to six
 times while it still crosses), as the shield does. Prints, every few steps, |J|, the
-training cost's reduction, the per-sensor RMS reduction under sim1's three tones, and the loop's
-dominant pole.
+training cost's reduction, the per-sensor RMS reduction under sim1's three tones, the worst PSD-peak
+reduction at those tones (sensor x tone), and the loop's dominant pole.
 
-    .venv/bin/python experiments/rl10/exact_descent.py [STEPS]
+With DRIVE_V > 0 the cost also counts white drive noise of DRIVE_V RMS on each of the four drives
+(the runs' `explore_white_v`), added at the actor's output: + sum_f (DRIVE_V^2 / F) ||(I - G K)^-1 G||_F^2
+over the whole 0-500 Hz grid. That is the energy by which a learned critic can see a lightly damped
+loop pole outside the exciter's band.
+
+    .venv/bin/python experiments/rl10/exact_descent.py [STEPS] [DRIVE_V]
 """
 import sys
 
@@ -44,10 +49,20 @@ def responses(w: np.ndarray, f: np.ndarray):
 
 
 def sensor_power(jac: torch.Tensor, g, x, zk, weight) -> torch.Tensor:
-    """(4,) sum_f weight(f) |((I - G K)^-1 X)_o|^2."""
+    """(4,) sum_f weight(f) |((I - G K)^-1 X)_o|^2; with x = G (F, 4, 4), the sum over the drives'
+    columns (white drive noise of unit power per grid point)."""
     kf = torch.einsum("alj,fl->faj", jac.reshape(4, 50, 4).to(torch.complex128), zk)   # (F, 4 act, 4 sens)
-    s = torch.linalg.solve(torch.eye(4, dtype=torch.complex128) - g @ kf, x.unsqueeze(-1)).squeeze(-1)
-    return (weight.unsqueeze(-1) * s.abs() ** 2).sum(0)
+    rhs = x.unsqueeze(-1) if x.dim() == 2 else x
+    s = torch.linalg.solve(torch.eye(4, dtype=torch.complex128) - g @ kf, rhs)
+    return (weight.view(-1, 1, 1) * s.abs() ** 2).sum((0, 2))
+
+
+def worst_peak(jac: torch.Tensor, gt, xt, zt) -> float:
+    """The worst PSD-peak reduction % over the 4 sensors and sim1's 3 tones: a linear loop scales the
+    PSD at a tone by |((I - G K)^-1 X)_o|^2 / |X_o|^2."""
+    kf = torch.einsum("alj,fl->faj", jac.reshape(4, 50, 4).to(torch.complex128), zt)
+    s = torch.linalg.solve(torch.eye(4, dtype=torch.complex128) - gt @ kf, xt.unsqueeze(-1)).squeeze(-1)
+    return float((100 * (1 - s.abs() ** 2 / xt.abs() ** 2)).min())
 
 
 def radius(jac: np.ndarray, w: np.ndarray):
@@ -74,7 +89,7 @@ def pole_gradients(jac: np.ndarray, w: np.ndarray, above: float) -> list:
     return out
 
 
-def main(steps: int = 400) -> None:
+def main(steps: int = 400, drive_v: float = 0.0) -> None:
     w = design_model_weights("fir")
     f = np.linspace(0.0, FS / 2, 40001)                              # 0.0125 Hz grid
     sos = butter(4, list(NOISE_BAND_HZ), btype="bandpass", fs=FS, output="sos")
@@ -85,19 +100,30 @@ def main(steps: int = 400) -> None:
     phi_t = torch.from_numpy(phi[band])
     gt, xt, zt = responses(w, np.array(SIM1_TONES_HZ))
     tone_w = torch.tensor(SIM1_AMPS_V) ** 2 / 2
+    if drive_v > 0:
+        fw = f[::10]                                                 # 0.125 Hz grid for the broadband term
+        gw, _, zw = responses(w, fw)
+        wn = torch.full((len(fw),), drive_v ** 2 / len(fw))
+
+        def train_cost(j):
+            return sensor_power(j, g, x, zk, phi_t).sum() + sensor_power(j, gw, gw, zw, wn).sum()
+    else:
+        def train_cost(j):
+            return sensor_power(j, g, x, zk, phi_t).sum()
     jac = torch.zeros(4, 200)
-    p0 = sensor_power(jac, g, x, zk, phi_t).sum().item()
+    p0 = train_cost(jac).item()
     t0 = sensor_power(jac, gt, xt, zt, tone_w)
-    print(f"{'step':>5} {'|J|':>6} {'cost red %':>10}  sim1 RMS red % (4 sensors)   radius at Hz")
+    print(f"{'step':>5} {'|J|':>6} {'cost red %':>10}  sim1 RMS red % (4 sensors)  worst peak %   radius at Hz")
     for it in range(steps + 1):
         j = jac.clone().requires_grad_(True)
-        cost = sensor_power(j, g, x, zk, phi_t).sum()
+        cost = train_cost(j)
         grad, = torch.autograd.grad(cost, j)
         if it % 20 == 0 or it == steps:
             rms = 100 * (1 - torch.sqrt(sensor_power(jac, gt, xt, zt, tone_w) / t0))
             r, fr = radius(jac.numpy(), w)
             print(f"{it:5d} {jac.norm().item():6.3f} {100 * (1 - cost.item() / p0):10.2f}  "
-                  + " ".join(f"{v:5.1f}" for v in rms.tolist()) + f"   {r:.4f} at {fr:5.1f}")
+                  + " ".join(f"{v:5.1f}" for v in rms.tolist()) + f"  {worst_peak(jac, gt, xt, zt):10.1f}"
+                  + f"   {r:.4f} at {fr:5.1f}")
         step = -STEP * grad / grad.norm()
         cand = jac + step
         r, _ = radius(cand.numpy(), w)
@@ -123,11 +149,12 @@ def main(steps: int = 400) -> None:
                 r, fr = radius(jac.numpy(), w)
                 rms = 100 * (1 - torch.sqrt(sensor_power(jac, gt, xt, zt, tone_w) / t0))
                 print(f"{it:5d} {jac.norm().item():6.3f} {100 * (1 - cost.item() / p0):10.2f}  "
-                      + " ".join(f"{v:5.1f}" for v in rms.tolist()) + f"   {r:.4f} at {fr:5.1f}  stopped: "
+                      + " ".join(f"{v:5.1f}" for v in rms.tolist()) + f"  {worst_peak(jac, gt, xt, zt):10.1f}"
+                      + f"   {r:.4f} at {fr:5.1f}  stopped: "
                       "every shortened tangent step crosses the bound")
                 break
         jac = cand.detach()
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 400)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 400, float(sys.argv[2]) if len(sys.argv) > 2 else 0.0)
