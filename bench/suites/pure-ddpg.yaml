@@ -9,7 +9,8 @@
 # actor file keeps the best periodic sim1 evaluation (`select: sim1-worst-psd`, exciter seeds 1000+):
 # model selection on the test tones, reported as such. The PPO arms of the same study are the suite
 # `pure-rl` (leaderboard/pure-rl.md), same evaluation grid.
-# The arm ddpg-crn-g99@fir changes one setting, the discount (0.95 -> 0.99).
+# The arm ddpg-crn-g99@fir changes one setting, the discount (0.95 -> 0.99); ddpg-crn-g99-aos1@fir
+# changes one more, the actor's observation scale (10 -> 1; the critic keeps 10).
 #   avcbench bench pure-ddpg     (resumable; about 30 min with --jobs 2 on a 2-core VM)
 description: >-
   Pure DDPG on `fir`: the paper's agent from the near-zero actor (no teacher), 400,000 plant-steps x 3
@@ -18,8 +19,9 @@ description: >-
   bilinear critic head that also sees the past drives, and the obs = 0 loop shielded at 0.999; the
   best periodic sim1 evaluation kept (model selection, exciter seeds 1000+). Scored on `fir`
   (simulation) and on `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine, 30 s
-  after 5 s. A second arm changes one setting, the discount 0.95 -> 0.99. Compare with the PPO arms of
-  `pure-rl`.
+  after 5 s. A second arm changes one setting, the discount 0.95 -> 0.99; a third changes one more, the
+  actor's own observation scale 10 -> 1 (`actor_obs_scale`; the critic keeps 10), which keeps its tanh
+  layers near-linear at the exciter's amplitude. Compare with the PPO arms of `pure-rl`.
 
 require_all: false
 
@@ -41,9 +43,20 @@ define:
                        explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
                        critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
                        loop_radius_max: 0.999, loop_shield: tangent, loop_check_every: 20}}}
+  # and one more change, the actor's observation scale 10 -> 1: at 10 the sensors' ~0.1 V reach its first
+  # tanh layer at ~1, where the actor keeps only 2/3 of its small-signal gain, and the critic (which sees
+  # the large-signal loop) then points uphill at the shield's bound (experiments/rl11/critic_direction.py;
+  # agents/policies/README.md, "A critic refitted on the current loop, and the tanh actor's two gains")
+  ddpg-crn-g99-aos1@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
+                 set: {threads: 1, eval_every_steps: 25000, gamma: 0.99, exciter_groups: 1,
+                       cross_row_reward: true, explore_white_v: 0.1, explore_sigma_init_v: 0,
+                       explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
+                       critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
+                       loop_radius_max: 0.999, loop_shield: tangent, loop_check_every: 20,
+                       actor_obs_scale: 1}}}
 
 grids:
-  - controllers: [none, ddpg-crn@fir, ddpg-crn-g99@fir]
+  - controllers: [none, ddpg-crn@fir, ddpg-crn-g99@fir, ddpg-crn-g99-aos1@fir]
     plants: [fir, rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
