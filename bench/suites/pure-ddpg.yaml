@@ -11,7 +11,7 @@
 # `pure-rl` (leaderboard/pure-rl.md), same evaluation grid.
 # The arm ddpg-crn-g99@fir changes one setting, the discount (0.95 -> 0.99); ddpg-crn-g99-aos1@fir
 # changes one more, the actor's observation scale (10 -> 1; the critic keeps 10).
-#   avcbench bench pure-ddpg     (resumable; about 30 min with --jobs 2 on a 2-core VM)
+#   avcbench bench pure-ddpg     (resumable; 19 min with --jobs 2 on the 2-core VM of session 12)
 description: >-
   Pure DDPG on `fir`: the paper's agent from the near-zero actor (no teacher), 400,000 plant-steps x 3
   training seeds, with common random numbers for its critic (one exciter realisation shared by the 64
