@@ -716,15 +716,19 @@ class LoopRestore:
         self.radius, self.max_steps = float(radius), int(max_steps)
         self.restores = 0
 
+    def _loop_matrix(self, actor: ActorMLP, create_graph: bool) -> torch.Tensor:
+        """``linear_loop_matrix`` of the actor's Jacobian at obs = 0, differentiable in its weights."""
+        jac = torch.autograd.functional.jacobian(actor, torch.zeros(OBS_DIM), create_graph=create_graph).double()
+        m = self.m0.clone()
+        m[:N_ACT, :OBS_DIM] = self.g0 @ jac
+        m[OBS_DIM:OBS_DIM + N_ACT, :OBS_DIM] = jac
+        return m
+
     def penalty(self, actor: ActorMLP, grad: bool = False):
         """(P, largest pole radius, {parameter: dP/dparameter} if ``grad``)."""
         params = [p for p in actor.parameters() if p.requires_grad]
         with torch.enable_grad() if grad else torch.no_grad():
-            jac = torch.autograd.functional.jacobian(actor, torch.zeros(OBS_DIM), create_graph=grad).double()
-            m = self.m0.clone()
-            m[:N_ACT, :OBS_DIM] = self.g0 @ jac
-            m[OBS_DIM:OBS_DIM + N_ACT, :OBS_DIM] = jac
-            mod = torch.linalg.eigvals(m).abs()
+            mod = torch.linalg.eigvals(self._loop_matrix(actor, grad)).abs()
             pen = torch.relu(mod - self.radius).pow(2).sum()
             g = {}
             if grad and float(pen.detach()) > 0:
@@ -736,11 +740,7 @@ class LoopRestore:
         """[{parameter: d|p|/dparameter}] for each loop pole p above the radius (a complex pair once)."""
         params = [p for p in actor.parameters() if p.requires_grad]
         with torch.enable_grad():
-            jac = torch.autograd.functional.jacobian(actor, torch.zeros(OBS_DIM), create_graph=True).double()
-            m = self.m0.clone()
-            m[:N_ACT, :OBS_DIM] = self.g0 @ jac
-            m[OBS_DIM:OBS_DIM + N_ACT, :OBS_DIM] = jac
-            ev = torch.linalg.eigvals(m)
+            ev = torch.linalg.eigvals(self._loop_matrix(actor, True))
             mods, imag = ev.detach().abs(), ev.detach().imag
             picks = [i for i in range(len(ev)) if float(mods[i]) > self.radius and float(imag[i]) >= 0]
             out = []
