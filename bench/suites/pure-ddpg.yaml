@@ -11,7 +11,9 @@
 # `pure-rl` (leaderboard/pure-rl.md), same evaluation grid.
 # The arm ddpg-crn-g99@fir changes one setting, the discount (0.95 -> 0.99); ddpg-crn-g99-aos1@fir
 # changes one more, the actor's observation scale (10 -> 1; the critic keeps 10).
-#   avcbench bench pure-ddpg     (resumable; 19 min with --jobs 2 on the 2-core VM of session 12)
+# Two arms of session 13 change two more settings: 256 transitions per gradient step and the bound at
+# 0.9995 / 0.9998.
+#   avcbench bench pure-ddpg     (resumable; 19 min with --jobs 2 on the 2-core VM of session 12 for three arms)
 description: >-
   Pure DDPG on `fir`: the paper's agent from the near-zero actor (no teacher), 400,000 plant-steps x 3
   training seeds, with common random numbers for its critic (one exciter realisation shared by the 64
@@ -21,7 +23,9 @@ description: >-
   (simulation) and on `rig` (emulated experiments) under sim1, exp2, exp3 and a 55 Hz sine, 30 s
   after 5 s. A second arm changes one setting, the discount 0.95 -> 0.99; a third changes one more, the
   actor's own observation scale 10 -> 1 (`actor_obs_scale`; the critic keeps 10), which keeps its tanh
-  layers near-linear at the exciter's amplitude. Compare with the PPO arms of `pure-rl`.
+  layers near-linear at the exciter's amplitude. Two more arms change two more settings, 256
+  transitions per gradient step (64 before) and the shield's bound at 0.9995 or 0.9998 (0.999 before).
+  Compare with the PPO arms of `pure-rl`.
 
 require_all: false
 
@@ -54,9 +58,29 @@ define:
                        critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
                        loop_radius_max: 0.999, loop_shield: tangent, loop_check_every: 20,
                        actor_obs_scale: 1}}}
+  # and two more changes, session 13: 256 transitions per gradient step (64 before; the critic's fit of the
+  # current loop and the actor's gradient average 4x the samples, same number of updates), and the shield's
+  # bound at 0.9995 or 0.9998 (0.999 before). Every near-linear run meets its bound at the 48.5 Hz pole within
+  # 25,000 plant-steps of the actor's fast phase and its best evaluation is at or just after that point, so
+  # the bound sets how much gain it keeps (agents/policies/README.md, "A larger batch and a looser bound")
+  ddpg-crn-g99-aos1-b256-r9995@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
+                 set: {threads: 1, eval_every_steps: 25000, gamma: 0.99, exciter_groups: 1,
+                       cross_row_reward: true, explore_white_v: 0.1, explore_sigma_init_v: 0,
+                       explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
+                       critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
+                       loop_radius_max: 0.9995, loop_shield: tangent, loop_check_every: 20,
+                       actor_obs_scale: 1, batch_size: 256}}}
+  ddpg-crn-g99-aos1-b256-r9998@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
+                 set: {threads: 1, eval_every_steps: 25000, gamma: 0.99, exciter_groups: 1,
+                       cross_row_reward: true, explore_white_v: 0.1, explore_sigma_init_v: 0,
+                       explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
+                       critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
+                       loop_radius_max: 0.9998, loop_shield: tangent, loop_check_every: 20,
+                       actor_obs_scale: 1, batch_size: 256}}}
 
 grids:
-  - controllers: [none, ddpg-crn@fir, ddpg-crn-g99@fir, ddpg-crn-g99-aos1@fir]
+  - controllers: [none, ddpg-crn@fir, ddpg-crn-g99@fir, ddpg-crn-g99-aos1@fir, ddpg-crn-g99-aos1-b256-r9995@fir,
+                  ddpg-crn-g99-aos1-b256-r9998@fir]
     plants: [fir, rig]
     scenarios: [sim1, exp2, exp3, "tones:55"]
     seeds: [0]
