@@ -7,12 +7,14 @@
 #   (d) simulation (`fir`) vs emulated experiment (`rig`): NMSE of the sensor and actuator signals.
 # The model-based classical controllers take their design model from `model:` (FxLMS, feedback FxLMS:
 # the secondary paths; LQG: every path). RL agents trained on `ode` / `ode-corrected` are in
-# sim2real-rl.yaml (`train` controllers): not run here, see its header for the budget.
+# sim2real-rl.yaml (`train` controllers): not run here, see its header for the budget. One fir-trained
+# pure DDPG recipe is (about 9 min of training with --jobs 2, or none when pure-ddpg's cache is present).
 # Records of the paper's length: 30 s scored after 5 s; one exciter seed (0).
 description: >-
   Sim-to-real with the rig emulator as the hardware: classical controllers designed on `fir`, `ode`
-  and `ode-corrected` and the shipped policies (trained on `fir`), evaluated on `rig`, 30 s scored after
-  5 s, exciter seed 0.
+  and `ode-corrected`, the shipped policies (trained on `fir`) and the paper's DDPG trained from zero on
+  `fir` without a teacher (`ddpg-crn-g99-aos1-b256-r9998@fir`, 3 training seeds; the recipe of
+  leaderboard/pure-ddpg.md), evaluated on `rig`, 30 s scored after 5 s, exciter seed 0.
 
 require_all: false
 
@@ -36,10 +38,20 @@ define:
   lqg-loweffort@ode: {controller: lqg, model: ode, options: {effort_weight: 1.0e-5}}
   # fxlms-id identifies the plant it runs on; the rig rings longer than the 50-tap model: 150 taps from 3 s
   fxlms-id-150: {controller: fxlms-id, options: {id_taps: 150, id_seconds: 3.0}}
+  # the paper's DDPG from the near-zero actor (no teacher) on fir: the recipe of suite pure-ddpg's arm of
+  # the same name (3 training seeds; its trainings share that suite's cache keys), leaderboard/pure-ddpg.md
+  ddpg-crn-g99-aos1-b256-r9998@fir: {train: {agent: ddpg, plant: fir, steps: 400000, seeds: [0, 1, 2],
+                 set: {threads: 1, eval_every_steps: 25000, gamma: 0.99, exciter_groups: 1,
+                       cross_row_reward: true, explore_white_v: 0.1, explore_sigma_init_v: 0,
+                       explore_sigma_end_v: 0, n_step: 50, critic_bilinear: true, critic_past_actions: true,
+                       critic_warmup_updates: 2000, lr_critic: 0.0005, lr_actor: 0.000003,
+                       loop_radius_max: 0.9998, loop_shield: tangent, loop_check_every: 20,
+                       actor_obs_scale: 1, batch_size: 256}}}
 
 grids:
   # (a) designed/trained on fir: the paper's Experiments #1-#3
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, fxlms-id-150, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, fxlms-id-150, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr,
+                  ddpg-crn-g99-aos1-b256-r9998@fir]
     plants: [rig]
     scenarios: [sim1, exp2, exp3]
     seeds: [0]
@@ -50,7 +62,7 @@ grids:
     scenarios: ["tones:55", sim1]
     seeds: [0]
   # (d) simulation on fir vs emulated experiment on rig, same drive (paper: Exp #1)
-  - controllers: [fxlms, fxlms-fb, lqg, ddpg]
+  - controllers: [fxlms, fxlms-fb, lqg, ddpg, ddpg-crn-g99-aos1-b256-r9998@fir]
     plants: [rig]
     scenarios: [sim1]
     seeds: [0]
