@@ -481,8 +481,12 @@ def render_sim2real(doc: dict, suite, figures: dict) -> str:
     trained = any(e["train_seed"] is not None for rows in doc["rows"].values() for e in rows)
     lines += ["## Learning agents", ""]
     if trained:
+        on_models = any(e["train_seed"] is not None and e["design_model"] != "fir"
+                        for rows in doc["rows"].values() for e in rows)
         lines += ["The `train` rows (`AGENT@PLANT`) are agents retrained on PLANT by this suite, one row per training "
-                  "seed in seed order; the suite file gives each recipe.", ""]
+                  "seed in seed order; the suite file gives each recipe." + ("" if on_models else
+                  " Agents retrained on `ode` / `ode-corrected` are `train` controllers of the suite `sim2real-rl` "
+                  "(`leaderboard/sim2real-rl.md`)."), ""]
     else:
         lines += ["The shipped policies (trained on `fir`) enter as rows where their files exist; missing ones are "
                   "listed below as not available. Agents retrained on `ode` / `ode-corrected` are `train` controllers "
