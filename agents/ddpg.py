@@ -28,6 +28,10 @@ class DDPGConfig(C.OffPolicyConfig):
 
     grad_clip: float = 10.0
     """Gradient-norm clip of actor and critic."""
+    actor_every: int = 1
+    """The actor steps at every this many critic steps (1 = the paper's DDPG; TD3's ``policy_delay``
+    without its other parts). With ``updates_per_step`` k and ``actor_every`` k the actor moves as often
+    per plant-step as at 1 and 1, and the critic fits each actor with k times the gradient steps."""
 
 
 # -- builders -----------------------------------------------------------------------------------
@@ -49,6 +53,8 @@ def make_agent(cfg: DDPGConfig, init_state: dict | None = None) -> dict:
 
 
 def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
+    if int(cfg.actor_every) < 1:
+        raise C.BadInput(f"actor_every must be >= 1 (critic steps per actor step), got {cfg.actor_every}")
     C.seed_everything(cfg.seed, cfg.threads)
     init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
     a = make_agent(cfg, init_state)
@@ -72,7 +78,7 @@ def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log
         torch.nn.utils.clip_grad_norm_(a["critic"].parameters(), cfg.grad_clip)
         torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip)
         a["opt_critic"].step()
-        if n_upd[0] > cfg.critic_warmup_updates:
+        if n_upd[0] > cfg.critic_warmup_updates and n_upd[0] % cfg.actor_every == 0:
             a["opt_actor"].step()
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_value"].detach())}

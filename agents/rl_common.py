@@ -204,6 +204,10 @@ class OffPolicyConfig(CommonConfig):
     square). Adam moves a weight by about the learning rate per step, so a head whose features are
     small (drives / 2 V, ~0.05) needs thousands of steps to reach the curvature of the true Q (measured:
     ``experiments/rl11/critic_direction.py``); a larger scale makes the needed weights small."""
+    critic_concave: bool = False
+    """With ``critic_quadratic``: the head's action-action block is -||L^T a||^2 (L 4 x 4, starting at
+    0.1 I) instead of a free block, so the head's curvature in the drives is never of the wrong sign (a
+    linear plant's Q is concave in the action; a free block was measured with two positive eigenvalues)."""
     critic_past_actions: bool = False
     """Asymmetric actor-critic: the critic(s) also see the last 50 applied drives (200 values, newest
     first), which with the sensor history make the FIR plant's state observable; the actor keeps the
@@ -398,14 +402,18 @@ class CriticMLP(nn.Module):
 
     def __init__(self, hidden=(200, 200, 200), obs_scale: float = 10.0, action_scale_v: float = 2.0,
                  past_actions: bool = False, bilinear: bool = False, quadratic: bool = False,
-                 head_scale: float = 1.0):
+                 head_scale: float = 1.0, concave: bool = False):
         super().__init__()
         # optional bilinear head a^T W obs (``quadratic``: a^T W [obs, past, a]): the part of Q through
         # which a linear plant's action gradient runs
         if bilinear and quadratic:
             raise BadInput("critic_bilinear and critic_quadratic are alternatives: set one")
-        width = OBS_DIM + ((HISTORY * N_ACT if past_actions else 0) + N_ACT if quadratic else 0)
+        if concave and not quadratic:
+            raise BadInput("critic_concave shapes the quadratic head: it needs critic_quadratic")
+        # concave: the action-action block is -||L^T a||^2 (below), not part of the bilinear map
+        width = OBS_DIM + ((HISTORY * N_ACT if past_actions else 0) + (0 if concave else N_ACT) if quadratic else 0)
         self.quadratic, self.head_scale = bool(quadratic), float(head_scale)
+        self.curvature = nn.Parameter(0.1 * torch.eye(N_ACT)) if concave else None
         self.bilinear = nn.Bilinear(N_ACT, width, 1, bias=False) if (bilinear or quadratic) else None
         if self.bilinear is not None:
             nn.init.zeros_(self.bilinear.weight)
@@ -423,7 +431,10 @@ class CriticMLP(nn.Module):
         scaled_past = [p / self.action_scale_v for p in past]
         q = self.net(torch.cat([obs, act] + scaled_past, -1))
         hs = self.head_scale
-        if self.quadratic:
+        if self.curvature is not None:
+            q = q + self.bilinear(act * hs, torch.cat([obs] + scaled_past, -1) * hs) \
+                - ((act * hs) @ self.curvature).pow(2).sum(-1, keepdim=True)
+        elif self.quadratic:
             q = q + self.bilinear(act * hs, torch.cat([obs] + scaled_past + [act], -1) * hs)
         elif self.bilinear is not None:
             q = q + self.bilinear(act * hs, obs * hs)
@@ -439,7 +450,8 @@ def make_critic(cfg) -> CriticMLP:
     return CriticMLP(cfg.hidden, cfg.obs_scale, past_actions=bool(getattr(cfg, "critic_past_actions", False)),
                      bilinear=bool(getattr(cfg, "critic_bilinear", False)),
                      quadratic=bool(getattr(cfg, "critic_quadratic", False)),
-                     head_scale=float(getattr(cfg, "critic_head_scale", 1.0)))
+                     head_scale=float(getattr(cfg, "critic_head_scale", 1.0)),
+                     concave=bool(getattr(cfg, "critic_concave", False)))
 
 
 class ValueMLP(nn.Module):

@@ -101,20 +101,45 @@ class LList(list):
 
 
 class _LineLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, recording node marks and refusing duplicate keys."""
+    """PyYAML's safe loader, recording node marks and refusing duplicate keys; YAML merge keys
+    (``<<: *anchor``) give defaults that the mapping's own keys override."""
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
 
 
 def _construct_mapping(loader, node):
     out = LDict()
     out.line = node.start_mark.line + 1
     out.key_lines = {}
-    loader.flatten_mapping(node)
+    merged: dict = {}
+    merged_lines: dict = {}
+    own = []
     for key_node, value_node in node.value:
+        if key_node.tag != _MERGE_TAG:
+            own.append((key_node, value_node))
+            continue
+        # `<<: *a` or `<<: [*a, *b]`: where several give a key, the first one listed wins (YAML 1.1)
+        sources = value_node.value if isinstance(value_node, yaml.SequenceNode) else [value_node]
+        for source in sources:
+            if not isinstance(source, yaml.MappingNode):
+                raise BadInput(f"{loader.name}:{source.start_mark.line + 1}: a merge key (<<) takes a mapping "
+                               f"or a list of mappings")
+            value = loader.construct_object(source, deep=True)
+            for key, item in value.items():
+                if key not in merged:
+                    merged[key] = item
+                    merged_lines[key] = value.key_lines.get(key, value.line)
+    out.update(merged)
+    out.key_lines.update(merged_lines)
+    seen = set()
+    for key_node, value_node in own:
         key = loader.construct_object(key_node, deep=True)
         if not isinstance(key, str):
             raise BadInput(f"{loader.name}:{key_node.start_mark.line + 1}: keys must be names, got {key!r}")
-        if key in out:
+        if key in seen:
             raise BadInput(f"{loader.name}:{key_node.start_mark.line + 1}: duplicate key {key!r}")
+        seen.add(key)
         out[key] = loader.construct_object(value_node, deep=True)
         out.key_lines[key] = key_node.start_mark.line + 1
     return out

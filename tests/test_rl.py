@@ -24,6 +24,8 @@ def _train(agent, tmp_path, **kw):
     mod = importlib.import_module(f"agents.{agent}")
     cls = {"ddpg": "DDPGConfig", "td3": "TD3Config", "sac": "SACConfig", "ppo": "PPOConfig"}[agent]
     extra = dict(rollout_steps=20, minibatch=40, epochs=2) if agent == "ppo" else OFF
+    if agent == "sac":   # SAC explores by its own policy and refuses the explore_* settings
+        extra = {k: v for k, v in extra.items() if not k.startswith("explore_")}
     cfg = getattr(mod, cls)(**{**TINY, **extra, **kw})
     out = tmp_path / f"{agent}.ckpt"
     res = mod.train(cfg, out, progress=False)
@@ -431,6 +433,30 @@ def test_the_cross_row_reward_cancels_the_exciters_energy_and_keeps_what_a_drive
     for groups in (0, 8):
         with pytest.raises(BadInput, match="cross_row_reward"):
             _train("ddpg", tmp_path, exciter_groups=groups, cross_row_reward=True)
+
+
+def test_ddpg_actor_every_holds_the_actor_between_its_steps(tmp_path):
+    """actor_every k: the actor steps at every k-th critic step only; with k beyond the run's updates it
+    never moves while the critic learns; k < 1 is refused."""
+    from agents.mlp import actor_hash
+
+    res, out, cfg = _train("ddpg", tmp_path, select="final", actor_every=10 ** 6)
+    actor, _ = load_actor(C.actor_file_for(out))
+    torch.manual_seed(0)
+    assert res["updates"] > cfg.critic_warmup_updates and actor_hash(actor) == actor_hash(C.make_actor(cfg))
+    crit = [r["loss_critic"] for r in C.Curve(C.load_checkpoint(out, "ddpg")["extra"]["curve"]).rows
+            if r["loss_critic"] != ""]
+    assert len(set(np.round(crit, 9))) > 1
+    (tmp_path / "k2").mkdir()
+    _, out2, _ = _train("ddpg", tmp_path / "k2", select="final", actor_every=2)
+    assert actor_hash(load_actor(C.actor_file_for(out2))[0]) != actor_hash(C.make_actor(cfg))
+    with pytest.raises(BadInput, match="actor_every must be >= 1"):
+        _train("ddpg", tmp_path, actor_every=0)
+
+
+def test_sac_refuses_the_exploration_settings_it_would_ignore(tmp_path):
+    with pytest.raises(BadInput, match="explore_white_v do\\(es\\) not apply"):
+        _train("sac", tmp_path, explore_white_v=0.1)
 
 
 def test_loop_restore_moves_an_unstable_actor_inside_the_radius_and_leaves_a_stable_one_alone():

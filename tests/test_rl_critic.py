@@ -143,6 +143,30 @@ def test_the_quadratic_critic_head_carries_the_past_drives_and_the_curvature_in_
     assert (g1 - g2).abs().max() > 0.1                    # the gradient depends on the past drives
 
 
+def test_the_concave_head_curves_q_down_in_every_drive_direction_whatever_its_weights():
+    # critic_concave: the quadratic head's action-action block is -||L^T a||^2, so d2Q/da2 of the head
+    # is -2 (hs/2)^2 L L^T, negative semi-definite for any L (a free block was measured with two
+    # positive eigenvalues, agents/policies/README.md, "What the same actor does with an exact critic")
+    from plants.errors import BadInput
+
+    with pytest.raises(BadInput, match="needs critic_quadratic"):
+        C.CriticMLP(concave=True)
+    hs = 10.0
+    critic = C.CriticMLP(hidden=(8,), past_actions=True, quadratic=True, concave=True, head_scale=hs)
+    assert critic.bilinear.in2_features == 200 + 200 and torch.equal(critic.curvature, 0.1 * torch.eye(4))
+    torch.nn.init.zeros_(critic.net[-1].weight)           # silence the MLP: Q is the head alone
+    torch.manual_seed(1)
+    obs, past, a = 0.1 * torch.randn(200), 0.3 * torch.randn(200), 0.2 * torch.randn(4)
+    for _ in range(3):
+        with torch.no_grad():
+            critic.bilinear.weight.normal_()
+            critic.curvature.normal_()
+        hess = torch.autograd.functional.hessian(lambda x: critic(obs, x, past).squeeze(), a)
+        lam = critic.curvature.detach()
+        assert torch.allclose(hess, -2 * (hs / 2) ** 2 * lam @ lam.T, rtol=1e-4, atol=1e-3)
+        assert torch.linalg.eigvalsh(hess).max() <= 1e-4 and hess.abs().max() > 1.0
+
+
 def test_past_drives_are_recorded_newest_first_and_cleared_at_a_reset():
     from plants.envs import make_env
 

@@ -238,6 +238,36 @@ def test_a_duplicate_key_is_refused(tmp_path):
     refused(p, 7, "duplicate key 'seeds'")
 
 
+def test_a_merge_key_gives_defaults_that_the_arms_own_settings_override(tmp_path):
+    p = write(tmp_path, """
+        define:
+          base: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0], set: &r {gamma: 0.95, n_step: 50}}}
+          longer: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0], set: &l {<<: *r, gamma: 0.99}}}
+          wider: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0], set: {<<: [*l, *r], batch_size: 256}}}
+        grids:
+          - {controllers: [base, longer, wider], plants: [fir], scenarios: [sim1]}
+        """)
+    base, longer, wider = (c.train.settings for c in load_suite(p).controllers)
+    assert base == {"gamma": 0.95, "n_step": 50}
+    assert longer == {"gamma": 0.99, "n_step": 50}                      # its own key wins
+    assert wider == {"gamma": 0.99, "n_step": 50, "batch_size": 256}    # the first merged mapping wins
+
+
+def test_shipped_pure_ddpg_arms_are_their_parents_recipe_with_the_named_changes():
+    arms = {c.label: c.train.settings for c in load_suite("pure-ddpg").controllers if c.train}
+    parent = arms["ddpg-crn-g99-aos1@fir"]
+    assert arms["ddpg-crn-g99-aos1-b256-r9998@fir"] == {**parent, "batch_size": 256, "loop_radius_max": 0.9998}
+    assert {k: v for k, v in parent.items() if k not in ("gamma", "actor_obs_scale")} == \
+        {k: v for k, v in arms["ddpg-crn@fir"].items() if k != "gamma"}
+
+
+def test_a_merge_of_a_non_mapping_and_a_duplicate_beside_a_merge_are_refused(tmp_path):
+    p = write(tmp_path, GOOD + "define:\n  x: {<<: [1, 2]}\n")
+    refused(p, 8, "merge key (<<) takes a mapping")
+    p = write(tmp_path, GOOD + "define:\n  x: &a {train: 1}\n  y: {<<: *a, seeds: 1, seeds: 2}\n")
+    refused(p, 9, "duplicate key 'seeds'")
+
+
 def test_invalid_yaml_is_refused_with_its_line(tmp_path):
     p = write(tmp_path, GOOD.replace("plants: [fir]", "plants: [fir"))
     with pytest.raises(BadInput, match="not valid YAML"):
