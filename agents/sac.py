@@ -15,6 +15,7 @@ Run: ``avcbench train sac --plant fir --seed 0 --out runs/sac-fir-s0.ckpt``.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -93,8 +94,6 @@ def make_agent(cfg: SACConfig, init_state: dict | None = None) -> dict:
 
 def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
     from torchrl.modules import TanhNormal
-
-    import dataclasses
 
     base = C.OffPolicyConfig()
     ignored = sorted(f.name for f in dataclasses.fields(base) if f.name.startswith("explore_")
