@@ -207,7 +207,8 @@ class OffPolicyConfig(CommonConfig):
     critic_concave: bool = False
     """With ``critic_quadratic``: the head's action-action block is -||L^T a||^2 (L 4 x 4, starting at
     0.1 I) instead of a free block, so the head's curvature in the drives is never of the wrong sign (a
-    linear plant's Q is concave in the action; a free block was measured with two positive eigenvalues)."""
+    linear plant's Q is concave in the action; a free block was measured with two positive eigenvalues).
+    With ``critic_bilinear``: the same term is added to the bilinear head a^T W obs."""
     critic_past_actions: bool = False
     """Asymmetric actor-critic: the critic(s) also see the last 50 applied drives (200 values, newest
     first), which with the sensor history make the FIR plant's state observable; the actor keeps the
@@ -408,8 +409,9 @@ class CriticMLP(nn.Module):
         # which a linear plant's action gradient runs
         if bilinear and quadratic:
             raise BadInput("critic_bilinear and critic_quadratic are alternatives: set one")
-        if concave and not quadratic:
-            raise BadInput("critic_concave shapes the quadratic head: it needs critic_quadratic")
+        if concave and not (quadratic or bilinear):
+            raise BadInput("critic_concave shapes the bilinear or quadratic head: it needs critic_bilinear or "
+                           "critic_quadratic")
         # concave: the action-action block is -||L^T a||^2 (below), not part of the bilinear map
         width = OBS_DIM + ((HISTORY * N_ACT if past_actions else 0) + (0 if concave else N_ACT) if quadratic else 0)
         self.quadratic, self.head_scale = bool(quadratic), float(head_scale)
@@ -432,8 +434,8 @@ class CriticMLP(nn.Module):
         q = self.net(torch.cat([obs, act] + scaled_past, -1))
         hs = self.head_scale
         if self.curvature is not None:
-            q = q + self.bilinear(act * hs, torch.cat([obs] + scaled_past, -1) * hs) \
-                - ((act * hs) @ self.curvature).pow(2).sum(-1, keepdim=True)
+            cross = torch.cat([obs] + scaled_past, -1) if self.quadratic else obs
+            q = q + self.bilinear(act * hs, cross * hs) - ((act * hs) @ self.curvature).pow(2).sum(-1, keepdim=True)
         elif self.quadratic:
             q = q + self.bilinear(act * hs, torch.cat([obs] + scaled_past + [act], -1) * hs)
         elif self.bilinear is not None:

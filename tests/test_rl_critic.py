@@ -149,8 +149,12 @@ def test_the_concave_head_curves_q_down_in_every_drive_direction_whatever_its_we
     # positive eigenvalues, agents/policies/README.md, "What the same actor does with an exact critic")
     from plants.errors import BadInput
 
-    with pytest.raises(BadInput, match="needs critic_quadratic"):
+    with pytest.raises(BadInput, match="needs critic_bilinear or critic_quadratic"):
         C.CriticMLP(concave=True)
+    flat = C.CriticMLP(hidden=(8,), bilinear=True, concave=True, head_scale=2.0)
+    torch.nn.init.zeros_(flat.net[-1].weight)
+    hess = torch.autograd.functional.hessian(lambda x: flat(0.1 * torch.ones(200), x).squeeze(), torch.zeros(4))
+    assert torch.allclose(hess, -2 * (2.0 / 2) ** 2 * 0.01 * torch.eye(4), atol=1e-6)   # bilinear + concave
     hs = 10.0
     critic = C.CriticMLP(hidden=(8,), past_actions=True, quadratic=True, concave=True, head_scale=hs)
     assert critic.bilinear.in2_features == 200 + 200 and torch.equal(critic.curvature, 0.1 * torch.eye(4))
