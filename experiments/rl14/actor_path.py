@@ -57,11 +57,12 @@ def costs(drive_v: float):
 
 
 def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int, gamma: float) -> None:
-    torch.set_default_dtype(torch.float64)
-    w, train_cost, (gt, xt, zt, tone_w), (fb, phi_b, fw, wn) = costs(drive_v)
-    torch.manual_seed(seed)
+    torch.set_default_dtype(torch.float32)   # exact_descent sets float64 on import; the actor is drawn
+    torch.manual_seed(seed)                  # in float32, as `avcbench train --seed SEED` draws it
     cfg = OffPolicyConfig(actor_obs_scale=1.0)
     actor = make_actor(cfg).double()
+    torch.set_default_dtype(torch.float64)
+    w, train_cost, (gt, xt, zt, tone_w), (fb, phi_b, fw, wn) = costs(drive_v)
     ws = [m.weight.detach().clone().requires_grad_(True) for m in actor.net if isinstance(m, torch.nn.Linear)]
 
     def jac_of(ws):
