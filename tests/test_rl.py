@@ -189,6 +189,18 @@ def test_train_command_refuses_a_resume_that_asks_for_another_config(tmp_path):
     assert p.returncode == 0, p.stderr
 
 
+def test_a_set_given_again_overrides_the_earlier_value_and_says_so(capsys):
+    """A settings file followed by a change (``--set gamma=0.99 ... --set gamma=0.999``) trains at the
+    last value, and the override is named on stderr; the same value twice is not remarked on."""
+    from agents.ddpg import DDPGConfig
+    from bench.commands.train import _parse_sets
+
+    got = _parse_sets(DDPGConfig, ["gamma=0.99", "n_step=50", "gamma=0.999", "n_step=50"])
+    assert got == {"gamma": 0.999, "n_step": 50}
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["--set gamma given again: 0.999 overrides 0.99"]
+
+
 def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
     _, out, _ = _train("ddpg", tmp_path)
     p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "td3", "--out", str(out), "--resume"], cwd=ROOT,

@@ -18,6 +18,8 @@ AGENTS = {"ddpg": ("agents.ddpg", "DDPGConfig"), "td3": ("agents.td3", "TD3Confi
 
 
 def _parse_sets(cls, sets) -> dict:
+    """``--set KEY=VALUE`` items -> {KEY: value} (JSON where it parses). A KEY given again overrides the
+    earlier value (so a settings file can be followed by a change), and a line on stderr says so."""
     import dataclasses
     import json
 
@@ -30,9 +32,12 @@ def _parse_sets(cls, sets) -> dict:
         if not eq or key not in fields:
             raise BadInput(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
         try:
-            out[key] = json.loads(val)
+            value = json.loads(val)
         except json.JSONDecodeError:
-            out[key] = val
+            value = val
+        if key in out and out[key] != value:
+            info(f"--set {key} given again: {value!r} overrides {out[key]!r}")
+        out[key] = value
     return out
 
 
@@ -43,7 +48,8 @@ def _parse_sets(cls, sets) -> dict:
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of networks, env and exploration.")
 @click.option("--out", "out", default=None, type=click.Path(dir_okay=False), help="Checkpoint path [runs/AGENT-PLANT-sSEED.ckpt].")
 @click.option("--resume", is_flag=True, help="Continue from --out (networks, optimizers, counters; the replay buffer refills).")
-@click.option("--set", "sets", multiple=True, help="Override a config field, e.g. --set gamma=0.9 (repeatable).")
+@click.option("--set", "sets", multiple=True, help="Override a config field, e.g. --set gamma=0.9 (repeatable; "
+              "a field given again: the last value wins, and stderr says so).")
 @click.option("--max-minutes", default=None, type=float, help="Stop after this much training wall time.")
 @click.option("--rerun", "rerun_file", default=None, type=click.Path(dir_okay=False), help="Log the curve to a rerun recording (.rrd).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")

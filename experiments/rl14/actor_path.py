@@ -56,6 +56,16 @@ def costs(drive_v: float):
     return w, train_cost, (gt, xt, zt, tone_w), (fb, phi_t, fw, wn)
 
 
+def print_cells(jac: torch.Tensor, gt, xt, zt) -> None:
+    """Print the (4 sensors, 3 tones) PSD-peak reduction % of the linear loop at sim1's tones (Table 2's cells)."""
+    kf = torch.einsum("alj,fl->faj", jac.reshape(4, 50, 4).to(torch.complex128), zt)
+    y = torch.linalg.solve(torch.eye(4, dtype=torch.complex128) - gt @ kf, xt.unsqueeze(-1)).squeeze(-1)
+    red = 100 * (1 - y.abs() ** 2 / xt.abs() ** 2)                     # (3 tones, 4 sensors)
+    print("Table 2 cells (rows: sensors 1-4; columns: " + ", ".join(f"{f:g} Hz" for f in SIM1_TONES_HZ) + "):")
+    for o in range(4):
+        print("   " + "  ".join(f"{v:5.1f}" for v in red[:, o].tolist()))
+
+
 def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int, gamma: float) -> None:
     torch.set_default_dtype(torch.float32)   # exact_descent sets float64 on import; the actor is drawn
     torch.manual_seed(seed)                  # in float32, as `avcbench train --seed SEED` draws it
@@ -88,13 +98,7 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
               + f"   {r:.4f} at {fr:5.1f}{note}", flush=True)
 
     def cells(jac):
-        """(4 sensors, 3 tones) PSD-peak reduction % of the linear loop at sim1's tones (Table 2's cells)."""
-        kf = torch.einsum("alj,fl->faj", jac.reshape(4, 50, 4).to(torch.complex128), zt)
-        y = torch.linalg.solve(torch.eye(4, dtype=torch.complex128) - gt @ kf, xt.unsqueeze(-1)).squeeze(-1)
-        red = 100 * (1 - y.abs() ** 2 / xt.abs() ** 2)                     # (3 tones, 4 sensors)
-        print("Table 2 cells (rows: sensors 1-4; columns: " + ", ".join(f"{f:g} Hz" for f in SIM1_TONES_HZ) + "):")
-        for o in range(4):
-            print("   " + "  ".join(f"{v:5.1f}" for v in red[:, o].tolist()))
+        print_cells(jac, gt, xt, zt)
 
     prev = None
     for it in range(steps + 1):
