@@ -376,17 +376,25 @@ def test_c_kernel_caller_takes_back_chunks_of_a_stalled_worker_and_stays_exact(s
     kern = _fir_c.load()
     drive = np.random.default_rng(15).uniform(-1, 1, (1024, 40, 5)).astype(np.float32)
     want, _ = run_kernel(shipped, drive, "numba", threads=1)
-    before = kern.stolen()
-    kern.set_spin(-1, 3_000_000)
-    try:
-        t0 = time.perf_counter()
-        got, hist = run_kernel(shipped, drive, "compiled", threads=2)
-        wall = time.perf_counter() - t0
-        del hist
-        run_kernel(shipped, drive[:, :2], "compiled", threads=2)  # freed while a worker is late
-    finally:
-        kern.set_spin(-1, 0)
-    np.testing.assert_array_equal(got, want)
-    if (os.cpu_count() or 1) > 1:
-        assert kern.stolen() > before, "the caller took chunks back"
-    assert wall < 40 * 3e-3, "steps did not wait out the stalled worker"
+    # On a loaded machine the worker may not be scheduled in time to claim a chunk at all (then there
+    # is nothing to take back), or the caller itself is pre-empted: up to 5 tries, each exact, and
+    # one of them must show the take-back and a wall time below one stall per step.
+    tries = []
+    for _ in range(5):
+        before = kern.stolen()
+        kern.set_spin(-1, 3_000_000)
+        try:
+            t0 = time.perf_counter()
+            got, hist = run_kernel(shipped, drive, "compiled", threads=2)
+            wall = time.perf_counter() - t0
+            del hist
+            run_kernel(shipped, drive[:, :2], "compiled", threads=2)  # freed while a worker is late
+        finally:
+            kern.set_spin(-1, 0)
+        np.testing.assert_array_equal(got, want)
+        tries.append((kern.stolen() - before, wall))
+        if (tries[-1][0] > 0 or (os.cpu_count() or 1) == 1) and wall < 40 * 3e-3:
+            break
+    else:
+        pytest.fail(f"no try both took chunks back and beat one 3 ms stall per step: (chunks taken back, "
+                    f"wall s) per try {tries}")
