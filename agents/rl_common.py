@@ -825,6 +825,9 @@ class StabilityShield:
         self.log = log or (lambda m: print(m, file=sys.stderr))
         self.safe = {k: v.detach().clone() for k, v in actor.state_dict().items()}
         self.rollbacks = 0
+        # what became of each step across the bound: the tangent projection alone brought it inside,
+        # a fraction of it was kept, none of it, or the actor went back (with its lr halved)
+        self.outcomes = {"tangent": 0, "part": 0, "none": 0, "rollback": 0}
         self.last_radius = float("nan")
         self.tangent = None     # "tangent": the LoopRestore whose penalty gradient gives the outward direction
 
@@ -877,6 +880,7 @@ class StabilityShield:
                 self.actor.load_state_dict({k: self.safe[k] + step[k] for k in step})
             if self._radius() <= cfg.loop_radius_max:
                 self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+                self.outcomes["tangent"] += 1
                 return
         if cfg.loop_shield in ("project", "tangent", "tangent-each"):
             # the largest fraction 2^-j (j = 1..4) of the step since the last accepted weights that keeps
@@ -892,12 +896,14 @@ class StabilityShield:
             with torch.no_grad():
                 self.actor.load_state_dict({k: self.safe[k] + step[k] * frac for k in step})
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+            self.outcomes["part" if frac > 0 else "none"] += 1
             if self.rollbacks <= 20 or self.rollbacks % 50 == 0:
                 self.log(f"[shield] update {updates}: loop radius {r:.4f} > {cfg.loop_radius_max}; kept "
                          f"{frac:g} of the step (shield {self.rollbacks})")
             return
         with torch.no_grad():
             self.actor.load_state_dict(self.safe)      # in place: the loss shares these tensors
+        self.outcomes["rollback"] += 1
         if self.opt is not None:
             self.opt.state.clear()
             for g in self.opt.param_groups:
@@ -905,6 +911,18 @@ class StabilityShield:
         lr = self.opt.param_groups[0]["lr"] if self.opt is not None else float("nan")
         self.log(f"[shield] update {updates}: loop radius {r:.4f} > {cfg.loop_radius_max}; back to the last "
                  f"accepted actor, actor lr now {lr:.3g} (rollback {self.rollbacks})")
+
+    def summary(self) -> dict:
+        """This run's steps across the bound (since the start or the last resume), by what became of
+        them: {"across", "tangent", "part", "none", "rollback"} (see ``outcomes``)."""
+        return {"across": self.rollbacks, **self.outcomes}
+
+    def report(self) -> None:
+        """One line on the log: how many steps crossed the bound and what the shield did with them."""
+        o = self.outcomes
+        self.log(f"[shield] steps across the loop bound {self.cfg.loop_radius_max}: {self.rollbacks}; "
+                 f"the tangent projection kept the rest of {o['tangent']}, part was kept of {o['part']}, "
+                 f"none of {o['none']}, back to the last accepted actor {o['rollback']}")
 
 
 def critic_gradient_check(critic: Callable, plant: str = "fir", gamma: float = 0.95, reward_scale: float = 1.0,
@@ -1477,11 +1495,14 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         bar.close()
     checkpoint()
     prov = write_actor()
+    if shield is not None:
+        shield.report()
     return {"agent": agent, "checkpoint": str(out), "actor_file": str(actor_file_for(out)),
             "plant_steps": steps, "updates": updates, "wall_s": wall(), "steps_per_s": steps / max(wall(), 1e-9),
             "updates_per_s": updates / max(wall(), 1e-9), "reward_scale": scale,
             "time_to_threshold": time_to_threshold, "best_eval": best["eval"],
-            "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"]}
+            "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"],
+            "shield": shield.summary() if shield is not None else None}
 
 
 def selection_score(ev: dict) -> float:

@@ -538,6 +538,9 @@ def test_the_tangent_shield_keeps_the_part_of_a_step_that_does_not_push_the_loop
         assert C.linear_loop_radius(a)["radius"] > bound
         shield.enforce(1)
         assert C.linear_loop_radius(a)["radius"] <= bound + 1e-12
+        # the tangent projections bring this step inside on their own; "project" keeps a fraction
+        want = {"tangent": 1} if mode.startswith("tangent") else {"part": 1}
+        assert shield.summary() == {"across": 1, **{k: want.get(k, 0) for k in ("tangent", "part", "none", "rollback")}}
         moved = a.net[-1].weight.detach() - w
         kept[mode] = float((moved * side).sum() / (0.05 * w.norm()))
         assert torch.count_nonzero(a.net[0].bias) == 0

@@ -230,6 +230,10 @@ def test_the_stability_shield_takes_back_a_step_across_the_boundary():
         out.weight.mul_(1.001)                        # a small step that stays inside
     shield.check(2)
     assert shield.rollbacks == 1 and shield.last_radius <= 0.999
+    assert shield.summary() == {"across": 1, "tangent": 0, "part": 0, "none": 0, "rollback": 1}
+    shield.report()
+    assert said[-1] == ("[shield] steps across the loop bound 0.999: 1; the tangent projection kept the rest of 0, "
+                        "part was kept of 0, none of 0, back to the last accepted actor 1")
     last_weight = [k for k in start if k.endswith("weight")][-1]     # the output layer's
     assert torch.equal(shield.safe[last_weight], out.weight)
     with pytest.raises(BadInput, match="FIR training plant"):

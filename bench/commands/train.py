@@ -6,7 +6,8 @@ networks, optimizers, counters), the actor file beside it (CKPT with suffix .pt:
 ``avcbench evaluate PATH`` runs) and the learning curve (.curve.csv, .curve.png). Progress bar on
 stderr. Checkpoints are written atomically: Ctrl-C leaves the last complete one. ``--resume`` continues
 CKPT under its own config (only --steps and --max-minutes may change; another --set, --plant or --seed is
-refused)."""
+refused). With ``loop_radius_max`` set, the summary's ``shield`` counts this run's steps across the bound
+by what the shield did with them (a last stderr line says the same); without it, ``shield`` is null."""
 from __future__ import annotations
 
 import click
