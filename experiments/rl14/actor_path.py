@@ -20,7 +20,11 @@ Table 2's cells (sensor x tone). With GAMMA < 1 the
 step follows instead the DPG direction an exact critic at that discount would give
 (``experiments/rl10/horizon_gradient.py``): what a DDPG run at that gamma would do with a perfect critic.
 
-    .venv/bin/python experiments/rl14/actor_path.py MODE [STEPS] [LR] [DRIVE_V] [SEED] [EVERY] [GAMMA]
+    .venv/bin/python experiments/rl14/actor_path.py MODE [STEPS] [LR] [DRIVE_V] [SEED] [EVERY] [GAMMA] [OUT] [INIT]
+
+With OUT (the -mlp modes), the network with its final weights (at a stop on the bound: the step that
+passed it) is written as a policy file for ``avcbench evaluate`` (OUT '' writes nothing). With INIT, the descent starts
+from that actor file (a near-linear arm's, biases zero) instead of the arm's initial actor.
 """
 import sys
 
@@ -31,6 +35,7 @@ sys.path.insert(0, "experiments/rl10")
 from exact_descent import radius, responses, sensor_power, worst_peak  # noqa: E402
 from horizon_gradient import dpg_gradient, setup  # noqa: E402
 
+from agents.mlp import load_actor, save_actor  # noqa: E402
 from agents.rl_common import OffPolicyConfig, make_actor  # noqa: E402
 from plants.registry import design_model_weights  # noqa: E402
 from plants.scenarios import SIM1_AMPS_V, SIM1_TONES_HZ  # noqa: E402
@@ -66,11 +71,17 @@ def print_cells(jac: torch.Tensor, gt, xt, zt) -> None:
         print("   " + "  ".join(f"{v:5.1f}" for v in red[:, o].tolist()))
 
 
-def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int, gamma: float) -> None:
+def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int, gamma: float,
+         out: str | None = None, init: str | None = None) -> None:
     torch.set_default_dtype(torch.float32)   # exact_descent sets float64 on import; the actor is drawn
     torch.manual_seed(seed)                  # in float32, as `avcbench train --seed SEED` draws it
     cfg = OffPolicyConfig(actor_obs_scale=1.0)
     actor = make_actor(cfg).double()
+    if init:    # start from a trained actor instead (its biases must be zero, as the arms' are)
+        loaded, _ = load_actor(init)
+        if any(m.bias.abs().max() > 0 for m in loaded.net if isinstance(m, torch.nn.Linear)) or loaded.obs_scale != 1.0:
+            raise SystemExit(f"{init}: the linearisation J = 2 W4 W3 W2 W1 needs zero biases and obs_scale 1")
+        actor.load_state_dict(loaded.state_dict())
     torch.set_default_dtype(torch.float64)
     w, train_cost, (gt, xt, zt, tone_w), (fb, phi_b, fw, wn) = costs(drive_v)
     ws = [m.weight.detach().clone().requires_grad_(True) for m in actor.net if isinstance(m, torch.nn.Linear)]
@@ -100,6 +111,21 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
     def cells(jac):
         print_cells(jac, gt, xt, zt)
 
+    def save(jac):
+        """With OUT (-mlp modes): the tanh actor with the current W1..W4 as a policy file, so that
+        ``avcbench evaluate OUT`` scores the network itself, not its linearisation."""
+        if not out or jac is None:
+            return
+        if not mode.endswith("mlp"):
+            raise SystemExit("OUT needs an -mlp mode (the other modes move J, not the network)")
+        lin = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+        with torch.no_grad():
+            for m, wk in zip(lin, ws):
+                m.weight.copy_(wk)
+        save_actor(out, actor.float(), "ddpg", {"command": "experiments/rl14/actor_path.py " + " ".join(sys.argv[1:]),
+                                                "seed": seed, "note": "exact-cost descent, not an avcbench train run"})
+        print(f"wrote {out} (|J| {jac_of(ws).norm().item():.3f})")
+
     prev = None
     for it in range(steps + 1):
         jac = jac_of(ws) if mode.endswith("mlp") else jac_param
@@ -109,6 +135,7 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
         if r > RADIUS_MAX:
             report(it, jd, cost.item(), "  <- passes the bound")
             cells(jd)
+            save(prev)
             return
         if it % every == 0:
             report(it, jd, cost.item())
@@ -131,10 +158,11 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
         prev = jd
     report(steps, prev, train_cost(prev).item(), "  (steps exhausted)")
     cells(prev)
+    save(prev)
 
 
 if __name__ == "__main__":
     a = sys.argv[1:]
     main(a[0], int(a[1]) if len(a) > 1 else 2000, float(a[2]) if len(a) > 2 else 1e-5,
          float(a[3]) if len(a) > 3 else 0.1, int(a[4]) if len(a) > 4 else 1, int(a[5]) if len(a) > 5 else 50,
-         float(a[6]) if len(a) > 6 else 1.0)
+         float(a[6]) if len(a) > 6 else 1.0, (a[7] or None) if len(a) > 7 else None, a[8] if len(a) > 8 else None)

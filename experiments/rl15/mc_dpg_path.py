@@ -16,7 +16,10 @@ iteration steps the loop R samples; the R x 64 samples whose return G_t = sum_{k
 
 i.e. the compatible critic Q(s, a) = V(s) + (a - mu(s))^T g fitted by Monte Carlo (Silver et al. 2014,
 "Deterministic policy gradient algorithms", section 4.3). The actor takes one Adam step (LR) on
--mean mu(obs_t) . g_t, as DDPG's actor loss -Q(s, mu(s)) would with that critic. The samples are K
+-mean mu(obs_t) . g_t, as DDPG's actor loss -Q(s, mu(s)) would with that critic. Its gradient,
+-mean (d mu/d theta)^T eps_t (G_t - b_t) / WHITE_V^2, is also the score-function (REINFORCE, Williams
+1992) gradient of the Gaussian exploration policy N(mu(s), WHITE_V^2 I): a policy gradient with
+truncated returns and the rows' leave-one-out baseline, no critic network, no replay, no model. The samples are K
 samples old (the actor of K / R iterations before). A shield as the arms' (``loop_radius_max``
 0.9998, checked every iteration on the actor's linearisation at obs = 0) rejects a step whose loop
 passes the bound and clears Adam's moments.
@@ -26,7 +29,10 @@ the linear loop's sim1 RMS and worst PSD-peak reductions and its dominant pole
 (``experiments/rl14/actor_path.py``'s figures), and at the end Table 2's cells; with OUT, the final
 actor is written as a policy file for ``avcbench evaluate``.
 
-    .venv/bin/python experiments/rl15/mc_dpg_path.py ITERS [R] [LR] [WHITE_V] [K] [SEED] [EVERY] [OUT]
+    .venv/bin/python experiments/rl15/mc_dpg_path.py ITERS [R] [LR] [WHITE_V] [K] [SEED] [EVERY] [OUT] [INIT]
+
+With INIT (an earlier run's OUT) the actor starts from that file instead; Adam's moments and the loop
+start afresh, so ITERS more iterations from INIT are not the same as one run of the sum.
 """
 import copy
 import sys
@@ -40,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "rl14"))
 from actor_path import costs, print_cells  # noqa: E402
 from exact_descent import radius, sensor_power, worst_peak  # noqa: E402
 
+from agents.mlp import load_actor, save_actor  # noqa: E402
 from agents.rl_common import N_ACT, OBS_DIM, OffPolicyConfig, make_actor  # noqa: E402
 from plants.envs import make_env  # noqa: E402
 
@@ -48,12 +55,14 @@ RADIUS_MAX = 0.9998
 
 
 def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1, horizon: int = 1500,
-         seed: int = 1, every: int = 50, out: str | None = None) -> None:
+         seed: int = 1, every: int = 50, out: str | None = None, init: str | None = None) -> None:
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float32)
     torch.manual_seed(seed)
     cfg = OffPolicyConfig(actor_obs_scale=1.0)
     actor = make_actor(cfg)
+    if init:    # go on from an earlier run's OUT (Adam's moments start afresh; the loop starts from rest)
+        actor.load_state_dict(load_actor(init)[0].state_dict())
     params = [m.weight for m in actor.net if isinstance(m, torch.nn.Linear)]
     opt = torch.optim.Adam(params, lr=lr)
     torch.set_default_dtype(torch.float64)
@@ -119,11 +128,12 @@ def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1,
             report(it, n * ROWS, time.time() - start, jac_now(), f"  ({rejected} steps rejected)" if rejected else "")
     print_cells(jac_now(), gt, xt, zt)
     if out:
-        torch.save({"state_dict": actor.state_dict()}, out)
+        save_actor(out, actor, "ddpg", {"command": "experiments/rl15/mc_dpg_path.py " + " ".join(sys.argv[1:]),
+                                        "seed": seed, "note": "MC-compatible DPG, not an avcbench train run"})
         print(f"wrote {out}")
 
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    conv = [int, int, float, float, int, int, int, str]
+    conv = [int, int, float, float, int, int, int, lambda v: v or None, str]
     main(*(f(v) for f, v in zip(conv, a)))

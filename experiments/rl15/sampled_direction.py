@@ -16,7 +16,7 @@ whose expectation is E[dQ_gamma/da obs^T] at a = mu(s) for a linear loop (eps in
 steady-state cost (gamma 1, drive noise counted), and against the exact action gradient along the same
 trajectory (``experiments/rl11/critic_direction.py``'s reference), for growing fractions of the data.
 
-    .venv/bin/python experiments/rl15/sampled_direction.py CKPT|init ROWS STEPS [WHITE_V] [GAMMA]
+    .venv/bin/python experiments/rl15/sampled_direction.py CKPT|ACTOR.pt|init ROWS STEPS [WHITE_V] [GAMMA]
 """
 import sys
 from pathlib import Path
@@ -31,6 +31,7 @@ from critic_direction import closed_loop_impulse  # noqa: E402
 from exact_descent import pole_gradients, radius  # noqa: E402
 
 from agents import ddpg  # noqa: E402
+from agents.mlp import load_actor  # noqa: E402
 from agents.rl_common import (HISTORY, N_ACT, OBS_DIM, OffPolicyConfig, config_from_dict, linear_loop_matrix,  # noqa: E402
                               load_checkpoint, make_actor)
 from plants.envs import make_env  # noqa: E402
@@ -46,6 +47,8 @@ def load_agent(which: str):
     if which == "init":
         torch.manual_seed(1)
         return make_actor(OffPolicyConfig(actor_obs_scale=1.0)), None, False
+    if which.endswith(".pt"):       # an actor file (e.g. mc_dpg_path.py's OUT): no critic to compare
+        return load_actor(which)[0], None, False
     payload = load_checkpoint(which, "ddpg")
     cfg = config_from_dict(ddpg.DDPGConfig, payload["config"])
     parts = ddpg.make_agent(cfg)
