@@ -122,7 +122,7 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
         with torch.no_grad():
             for m, wk in zip(lin, ws):
                 m.weight.copy_(wk)
-        save_actor(out, actor.float(), "ddpg", {"command": "experiments/rl14/actor_path.py " + " ".join(sys.argv[1:]),
+        save_actor(out, actor.float(), "exact-descent", {"command": "experiments/rl14/actor_path.py " + " ".join(sys.argv[1:]),
                                                 "seed": seed, "note": "exact-cost descent, not an avcbench train run"})
         print(f"wrote {out} (|J| {jac_of(ws).norm().item():.3f})")
 

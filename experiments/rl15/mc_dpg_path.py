@@ -128,7 +128,7 @@ def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1,
             report(it, n * ROWS, time.time() - start, jac_now(), f"  ({rejected} steps rejected)" if rejected else "")
     print_cells(jac_now(), gt, xt, zt)
     if out:
-        save_actor(out, actor, "ddpg", {"command": "experiments/rl15/mc_dpg_path.py " + " ".join(sys.argv[1:]),
+        save_actor(out, actor, "mc-dpg", {"command": "experiments/rl15/mc_dpg_path.py " + " ".join(sys.argv[1:]),
                                         "seed": seed, "note": "MC-compatible DPG, not an avcbench train run"})
         print(f"wrote {out}")
 
