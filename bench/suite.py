@@ -66,7 +66,7 @@ import yaml
 from plants.errors import BadInput
 
 SUITE_DIR = Path(__file__).resolve().parent / "suites"
-TRAINABLE_AGENTS = ("ddpg", "td3", "sac", "ppo")
+TRAINABLE_AGENTS = ("ddpg", "td3", "sac", "ppo", "reinforce")
 FLOOR_METRICS = ("worst_peak_pct", "mean_peak_pct", "worst_rms_pct", "mean_rms_pct", "bound_fraction")
 
 TOP_KEYS = ("name", "description", "require_all", "evaluation", "define", "grids", "leaderboard", "floors",

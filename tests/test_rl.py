@@ -210,7 +210,7 @@ def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
 
 # The policies this revision ships (agents/policies/README.md). A listed file that is missing fails;
 # a .pt file in the folder that is not listed fails too, so the list and the folder cannot drift apart.
-SHIPPED = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr")
+SHIPPED = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce")
 POLICY_DIR = ROOT / "agents" / "policies"
 
 

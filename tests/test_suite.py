@@ -44,7 +44,7 @@ def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_
     s = load_suite("ci")
     labels = [c.label for c in s.controllers]
     assert [c for c in labels if c in CONTRACT_CONTROLLERS] == CONTRACT_CONTROLLERS   # the contract's, in order
-    assert set(labels) - set(CONTRACT_CONTROLLERS) == {"fxlms-id"}                    # and our extension
+    assert set(labels) - set(CONTRACT_CONTROLLERS) == {"fxlms-id", "reinforce"}       # and our extensions
     assert {"fir", "rig", "ode"} <= set(s.plants)
     assert {p.split(":")[1] for p in s.plants if p.startswith("perturbed:")} == {"easy", "medium", "hard"}
     assert set(s.scenarios) == {"sim1", "exp2", "exp3", "noise"}
@@ -53,7 +53,8 @@ def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_
     assert len(s.cells) == len(set(s.cells))
 
 
-@pytest.mark.parametrize("name", ["full", "robustness", "sim2real", "sim2real-rl", "dr", "pure-rl", "pure-ddpg"])
+@pytest.mark.parametrize("name", ["full", "robustness", "sim2real", "sim2real-rl", "dr", "pure-rl", "pure-ddpg",
+                                  "reinforce"])
 def test_the_other_shipped_suites_parse(name):
     s = load_suite(name)
     assert s.cells and s.name == name

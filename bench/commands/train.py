@@ -1,7 +1,7 @@
 """avcbench train AGENT --plant P [--steps N] [--seed S] [--out CKPT] [--resume] [--set KEY=VALUE ...]
 [--rerun FILE] [--json]
 
-Trains ddpg, td3, sac or ppo (agents/NAME.py) on a plant. Writes the training checkpoint CKPT (config,
+Trains ddpg, td3, sac, ppo or reinforce (agents/NAME.py) on a plant. Writes the training checkpoint CKPT (config,
 networks, optimizers, counters), the actor file beside it (CKPT with suffix .pt: what
 ``avcbench evaluate PATH`` runs) and the learning curve (.curve.csv, .curve.png). Progress bar on
 stderr. Checkpoints are written atomically: Ctrl-C leaves the last complete one. ``--resume`` continues
@@ -15,7 +15,8 @@ import click
 from bench.cliutil import emit_json, info
 
 AGENTS = {"ddpg": ("agents.ddpg", "DDPGConfig"), "td3": ("agents.td3", "TD3Config"),
-          "sac": ("agents.sac", "SACConfig"), "ppo": ("agents.ppo", "PPOConfig")}
+          "sac": ("agents.sac", "SACConfig"), "ppo": ("agents.ppo", "PPOConfig"),
+          "reinforce": ("agents.reinforce", "ReinforceConfig")}
 
 
 def _parse_sets(cls, sets) -> dict:
@@ -56,7 +57,7 @@ def _parse_sets(cls, sets) -> dict:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
 def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_file, quiet, as_json):
-    """Train an RL agent (ddpg, td3, sac, ppo) on a plant."""
+    """Train an RL agent (ddpg, td3, sac, ppo, reinforce) on a plant."""
     import dataclasses
     import importlib
     from pathlib import Path

@@ -18,23 +18,23 @@ evaluation: {seconds: 10, warmup: 2, model: fir}
 
 grids:
   # the identified plant and the rig emulator (emulated experiments), the paper's four scenarios
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]
     plants: [fir]
     scenarios: [sim1, exp2, exp3, noise]
     seeds: [0]
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]   # lqr: simulation only
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]   # lqr: simulation only
     plants: [rig]
     scenarios: [sim1, exp2, exp3, noise]
     seeds: [0]
   # plant mismatch: one member of each tier, and the 3-DOF model
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]
     plants:
       - {perturbed: easy, members: [0]}
       - {perturbed: medium, members: [0]}
       - {perturbed: hard, members: [0]}
     scenarios: [sim1, noise]
     seeds: [0]
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]
     plants: [ode]
     scenarios: [sim1]
     seeds: [0]

@@ -29,10 +29,23 @@ the linear loop's sim1 RMS and worst PSD-peak reductions and its dominant pole
 (``experiments/rl14/actor_path.py``'s figures), and at the end Table 2's cells; with OUT, the final
 actor is written as a policy file for ``avcbench evaluate``.
 
-    .venv/bin/python experiments/rl15/mc_dpg_path.py ITERS [R] [LR] [WHITE_V] [K] [SEED] [EVERY] [OUT] [INIT]
+    .venv/bin/python experiments/rl15/mc_dpg_path.py ITERS [R] [LR] [WHITE_V] [K] [SEED] [EVERY] [OUT] [INIT] \
+        [GRAD] [SHIELD_EVERY] [THREADS]
 
 With INIT (an earlier run's OUT) the actor starts from that file instead; Adam's moments and the loop
 start afresh, so ITERS more iterations from INIT are not the same as one run of the sum.
+
+Cost (session 17, measured on the 2-vCPU VM, one thread): per iteration, 42 ms of loop steps, 212 ms
+of the actor's forward and backward over the 6,400 samples and 100 ms of the shield's eigenvalues.
+GRAD = ``lin`` replaces the backward over the samples by the small-signal form of the same loss:
+for an actor u = J obs, -mean mu(obs_t) . g_t = -<J, mean g_t obs_t^T>, so the step back-propagates
+that (4, 200) matrix through the actor's obs = 0 Jacobian J(theta) (the Jacobian every shield and the
+sim1 figures here use). It is the exact gradient for a linear actor and, for the near-linear one
+(biases zero, tanh odd), the gradient of its linearisation; still model-free (samples, drive noise and
+returns only). SHIELD_EVERY = S checks the bound every S iterations and a rejection goes back to the
+last checked actor. THREADS sets torch's threads.
+
+    ... [OUT] [INIT] [GRAD net|lin] [SHIELD_EVERY 1] [THREADS 1]
 """
 import copy
 import sys
@@ -55,8 +68,11 @@ RADIUS_MAX = 0.9998
 
 
 def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1, horizon: int = 1500,
-         seed: int = 1, every: int = 50, out: str | None = None, init: str | None = None) -> None:
-    torch.set_num_threads(1)
+         seed: int = 1, every: int = 50, out: str | None = None, init: str | None = None, grad: str = "net",
+         shield_every: int = 1, threads: int = 1) -> None:
+    if grad not in ("net", "lin"):
+        raise SystemExit(f"GRAD must be net or lin, got {grad!r}")
+    torch.set_num_threads(threads)
     torch.set_default_dtype(torch.float32)
     torch.manual_seed(seed)
     cfg = OffPolicyConfig(actor_obs_scale=1.0)
@@ -73,6 +89,10 @@ def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1,
 
     def jac_now():
         return torch.autograd.functional.jacobian(lambda o: actor(o), torch.zeros(OBS_DIM)).double()
+
+    def jac_graph():    # (4, 200) d mu / d obs at obs = 0, differentiable in the weights
+        return torch.autograd.functional.jacobian(lambda o: actor(o), torch.zeros(OBS_DIM), create_graph=True,
+                                                  vectorize=True)
 
     def report(it, steps, wall, jac, note=""):
         rms = 100 * (1 - torch.sqrt(sensor_power(jac, gt, xt, zt, tone_w) / t0))
@@ -113,17 +133,21 @@ def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1,
             adv = g_ret - (g_ret.sum(1, keepdims=True) - g_ret) / (ROWS - 1)
             idx = torch.from_numpy(ts % keep)
             g = eps_ring[idx] * torch.from_numpy(adv).float().unsqueeze(-1) / white_v ** 2
-            loss = -(actor(obs_ring[idx].reshape(-1, OBS_DIM)) * g.reshape(-1, N_ACT)).sum(-1).mean()
+            if grad == "net":
+                loss = -(actor(obs_ring[idx].reshape(-1, OBS_DIM)) * g.reshape(-1, N_ACT)).sum(-1).mean()
+            else:
+                gm = g.reshape(-1, N_ACT).T @ obs_ring[idx].reshape(-1, OBS_DIM) / g.shape[0] / g.shape[1]
+                loss = -(jac_graph() * gm).sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
-            jac = jac_now()
-            if radius(jac.numpy(), w)[0] > RADIUS_MAX:
-                actor.load_state_dict(accepted)
-                opt.state.clear()
-                rejected += 1
-            else:
-                accepted = copy.deepcopy(actor.state_dict())
+            if it % shield_every == 0:
+                if radius(jac_now().numpy(), w)[0] > RADIUS_MAX:
+                    actor.load_state_dict(accepted)
+                    opt.state.clear()
+                    rejected += 1
+                else:
+                    accepted = copy.deepcopy(actor.state_dict())
         if it % every == 0 or it == iters:
             report(it, n * ROWS, time.time() - start, jac_now(), f"  ({rejected} steps rejected)" if rejected else "")
     print_cells(jac_now(), gt, xt, zt)
@@ -135,5 +159,5 @@ def main(iters: int, r_steps: int = 100, lr: float = 1e-5, white_v: float = 0.1,
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    conv = [int, int, float, float, int, int, int, lambda v: v or None, str]
+    conv = [int, int, float, float, int, int, int, lambda v: v or None, lambda v: v or None, str, int, int]
     main(*(f(v) for f, v in zip(conv, a)))
