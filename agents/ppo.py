@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 
@@ -108,8 +107,6 @@ def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
 def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from agents.mlp import save_actor
-
     out = Path(out)
     log = log or (lambda m: print(m, file=sys.stderr))
     C.seed_everything(cfg.seed, cfg.threads)
@@ -140,6 +137,7 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
         env.set_seed(cfg.seed + steps)
     col = C.Collect(env)
     col.start()
+    rr = C.RerunCurve(AGENT, rerun) if rerun else None
     b, t_roll = cfg.num_envs, cfg.rollout_steps
     bar = C.Progress(cfg.total_steps, steps, disable=not progress, desc=AGENT)
     t0 = time.perf_counter()
@@ -148,19 +146,11 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     wall = lambda: wall_before + time.perf_counter() - t0  # noqa: E731
 
     def finish() -> dict:
-        C.save_checkpoint(out, AGENT, cfg, modules, {
-            "steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
-            "best": best, "evals": evals, "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold,
-            "provenance": prov_extra})
-        with torch.random.fork_rng(devices=[]):   # a fresh module draws init weights: keep the run's RNG
-            shipped = C.make_actor(cfg)
-        use_best = cfg.select != "final" and best["state"] is not None
-        shipped.load_state_dict(best["state"] if use_best else a["actor"].state_dict())
-        prov = C.provenance(AGENT, cfg, wall(), steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
-                            if use_best else "final"), time_to_threshold=time_to_threshold, **prov_extra)
-        save_actor(C.actor_file_for(out), shipped, AGENT, prov)
-        curve.write(out.with_suffix(""))
-        return prov
+        extra = {"steps": steps, "updates": updates, "wall_s": wall(), "reward_scale": scale, "curve": curve.rows,
+                 "best": best, "evals": evals, "torch_rng": torch.get_rng_state(), "time_to_threshold": time_to_threshold,
+                 "provenance": prov_extra}
+        return C.write_run(out, AGENT, cfg, modules, extra, a["actor"], best, curve, wall(), steps, time_to_threshold,
+                           **prov_extra)
 
     # the stability shield acts on the mean network; PPO's one optimizer also moves the critic, so a
     # rollback leaves the learning rates alone
@@ -220,29 +210,19 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             curve.add(plant_steps=steps, wall_s=round(wall(), 2), episode_return=("" if ret is None else ret),
                       mean_reward_scaled=float(data.get(("next", "reward")).mean()),
                       loss_actor=float(ltd["loss_objective"].detach()), loss_critic=float(ltd["loss_critic"].detach()))
+            if rr is not None:
+                rr.log("train/mean_reward_scaled", steps, curve.rows[-1]["mean_reward_scaled"])
             if steps >= next_eval:
                 next_eval = C.next_multiple(steps, cfg.eval_every_steps)
-                ev = C.quick_eval(a["actor"], cfg.eval_plant, "sim1", cfg.eval_seconds)
-                if cfg.eval_plant == "fir":
-                    ev["loop"] = C.linear_loop_radius(a["actor"])
-                evals.append((steps, ev))
-                curve.add(plant_steps=steps, wall_s=round(wall(), 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
-                          sim1_worst_rms_pct=ev["worst_rms_pct"])
-                score = ev["worst_psd_pct"] if ev["stable"] and min(ev["rms_red_pct"]) > 0 else -math.inf
-                if time_to_threshold is None and score >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
-                    time_to_threshold = {"wall_s": round(wall(), 1), "plant_steps": steps}
-                if score > best["score"]:
-                    best = {"score": score, "state": {k: v.clone() for k, v in a["actor"].state_dict().items()},
-                            "eval": ev, "steps": steps}
-                bar.bar.write(f"[ppo] {steps / 1e6:.2f} M steps: sim1 RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
-                              f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %" + ("" if "loop" not in ev else
-                              f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz"),
-                              file=sys.stderr)
+                best, time_to_threshold = C.periodic_eval(AGENT, a["actor"], cfg, steps, wall(), evals, curve, best,
+                                                          time_to_threshold, lambda m: bar.bar.write(m, file=sys.stderr), rr)
             if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
                 finish()
                 last_ckpt = time.perf_counter()
     finally:
         bar.close()
+        if rr is not None:
+            rr.close()
     prov = finish()
     if shield is not None:
         shield.report()

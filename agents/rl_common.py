@@ -1370,13 +1370,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     next_curve = next_multiple(steps, cfg.curve_every_steps)
     next_eval = next_multiple(steps, cfg.eval_every_steps)
     losses: dict = {}
-    rr = None
-    if rerun:
-        import rerun as rr_mod
-
-        rr = rr_mod
-        rr.init(f"avcbench-train-{agent}", spawn=False)
-        rr.save(rerun)
+    rr = RerunCurve(agent, rerun) if rerun else None
 
     def wall() -> float:
         return wall_before + time.perf_counter() - t0
@@ -1454,8 +1448,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                           loss_critic=losses.get("critic", ""))
                 recent.clear()
                 if rr is not None:
-                    rr.set_time("plant_steps", sequence=steps)
-                    rr.log("train/mean_reward_scaled", rr.Scalars(curve.rows[-1]["mean_reward_scaled"]))
+                    rr.log("train/mean_reward_scaled", steps, curve.rows[-1]["mean_reward_scaled"])
             if steps >= next_eval:
                 next_eval = next_multiple(steps, cfg.eval_every_steps)
                 if shield is not None and updates > getattr(cfg, "critic_warmup_updates", 0):
@@ -1486,13 +1479,15 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                               f"; {cfg.select_plant} worst member: PSD-peak {sel['worst_member_psd_pct']:.1f} %, "
                               f"RMS {sel['worst_member_rms_pct']:.1f} %"), file=sys.stderr)
                 if rr is not None:
-                    rr.log("eval/sim1_worst_psd_pct", rr.Scalars(ev["worst_psd_pct"]))
+                    rr.log("eval/sim1_worst_psd_pct", steps, ev["worst_psd_pct"])
             if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
                 checkpoint()
                 write_actor()
                 last_ckpt = time.perf_counter()
     finally:
         bar.close()
+        if rr is not None:
+            rr.close()
     checkpoint()
     prov = write_actor()
     if shield is not None:
@@ -1521,6 +1516,73 @@ def selection_score(ev: dict) -> float:
             return -math.inf
         score = min(score, sel["worst_member_psd_pct"], sel["worst_member_rms_pct"])
     return float(score)
+
+
+class RerunCurve:
+    """``avcbench train --rerun FILE``: the learning curve as rerun scalars on the ``plant_steps``
+    timeline, written to a temporary file beside FILE and renamed at ``close`` (also after Ctrl-C)."""
+
+    def __init__(self, agent: str, path: str | Path):
+        import rerun as rr
+
+        self.rr, self.path = rr, Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.part")
+        self.rec = rr.RecordingStream(f"avcbench-train-{agent}")
+        self.rec.save(str(self.tmp))
+
+    def log(self, entity: str, steps: int, value: float) -> None:
+        self.rec.set_time("plant_steps", sequence=int(steps))
+        self.rec.log(entity, self.rr.Scalars(float(value)))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+        os.replace(self.tmp, self.path)
+
+
+def periodic_eval(agent: str, actor: ActorMLP, cfg, steps: int, wall_s: float, evals: list, curve: Curve,
+                  best: dict, time_to_threshold, write: Callable[[str], None], rr: "RerunCurve | None" = None) -> tuple[dict, Any]:
+    """The on-policy agents' (ppo, reinforce) periodic sim1 evaluation of ``actor``: ``quick_eval`` (and
+    on `fir` its obs = 0 loop), appended to ``evals`` and the curve, one line to ``write``, a scalar to
+    ``rr``. Returns (best, time_to_threshold), updated: the best stable actor that lowers every RMS, by
+    its worst PSD-peak cell, and the first evaluation with worst peak >= 62.24 % and every RMS >= 49.1 %
+    (the paper's worst cells of Tables 2 and 1)."""
+    ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
+    if cfg.eval_plant == "fir":
+        ev["loop"] = linear_loop_radius(actor)
+    evals.append((steps, ev))
+    curve.add(plant_steps=steps, wall_s=round(wall_s, 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
+              sim1_worst_rms_pct=ev["worst_rms_pct"])
+    score = ev["worst_psd_pct"] if ev["stable"] and min(ev["rms_red_pct"]) > 0 else -math.inf
+    if time_to_threshold is None and score >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
+        time_to_threshold = {"wall_s": round(wall_s, 1), "plant_steps": steps}
+    if score > best["score"]:
+        best = {"score": score, "state": {k: v.clone() for k, v in actor.state_dict().items()}, "eval": ev, "steps": steps}
+    write(f"[{agent}] {steps / 1e6:.2f} M steps: sim1 RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
+          f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %" + ("" if "loop" not in ev else
+          f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz"))
+    if rr is not None:
+        rr.log("eval/sim1_worst_psd_pct", steps, ev["worst_psd_pct"])
+    return best, time_to_threshold
+
+
+def write_run(out: str | Path, agent: str, cfg, modules: dict, extra: dict, actor: ActorMLP, best: dict, curve: Curve,
+              wall_s: float, steps: int, time_to_threshold, **more) -> dict:
+    """An on-policy run's files: the checkpoint (``modules`` and ``extra``), the actor file (the best
+    periodic evaluation's weights unless ``cfg.select`` is "final") and the learning curve. Returns the
+    actor file's provenance (``more`` added to it)."""
+    from agents.mlp import save_actor
+
+    save_checkpoint(out, agent, cfg, modules, extra)
+    with torch.random.fork_rng(devices=[]):   # a fresh module draws init weights: keep the run's RNG
+        shipped = make_actor(cfg)
+    use_best = cfg.select != "final" and best["state"] is not None
+    shipped.load_state_dict(best["state"] if use_best else actor.state_dict())
+    prov = provenance(agent, cfg, wall_s, steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
+                      if use_best else "final"), time_to_threshold=time_to_threshold, **more)
+    save_actor(actor_file_for(out), shipped, agent, prov)
+    curve.write(Path(out).with_suffix(""))
+    return prov
 
 
 def act(actor: ActorMLP, obs) -> np.ndarray:

@@ -565,3 +565,37 @@ def test_each_pole_gradient_is_the_derivative_of_that_poles_modulus():
         wp += eps * g
     r1 = C.linear_loop_radius(actor)["radius"]
     assert r1 - r0 == pytest.approx(eps * float(g.pow(2).sum()), rel=0.05)
+
+
+@pytest.mark.parametrize("agent", ["ddpg", "ppo", "reinforce"])
+def test_train_rerun_records_the_learning_curve_and_the_evaluations(agent, tmp_path):
+    """``avcbench train --rerun FILE``: the curve's mean reward and every periodic evaluation's worst
+    PSD-peak reduction as rerun scalars on the plant_steps timeline, the same numbers as the curve's
+    rows; the file appears complete (no temporary left beside it)."""
+    import importlib
+
+    from rerun.chunk import RrdReader
+
+    mod = importlib.import_module(f"agents.{agent}")
+    if agent == "reinforce":
+        cfg = mod.ReinforceConfig(**{**TINY, "total_steps": 1920, "window_steps": 20, "horizon": 30,
+                                     "episode_steps": 500, "curve_every_steps": 320})
+    else:
+        cls = {"ddpg": "DDPGConfig", "ppo": "PPOConfig"}[agent]
+        extra = dict(rollout_steps=20, minibatch=40, epochs=2) if agent == "ppo" else OFF
+        cfg = getattr(mod, cls)(**{**TINY, **extra})
+    rrd = tmp_path / "curve.rrd"
+    mod.train(cfg, tmp_path / "run.ckpt", progress=False, rerun=str(rrd))
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+    chunks = list(RrdReader(rrd).stream())
+
+    def values(entity):
+        cols = [c.to_record_batch().column("Scalars:scalars") for c in chunks if c.entity_path == entity]
+        return np.concatenate([np.asarray(col.flatten(), dtype=float) for col in cols]) if cols else np.array([])
+
+    rows = C.Curve(C.load_checkpoint(tmp_path / "run.ckpt", agent)["extra"]["curve"]).rows
+    reward = [r["mean_reward_scaled"] for r in rows if r["mean_reward_scaled"] != ""]
+    worst = [r["sim1_worst_psd_pct"] for r in rows if r["sim1_worst_psd_pct"] != ""]
+    assert len(reward) >= 2 and len(worst) >= 1
+    np.testing.assert_allclose(values("/train/mean_reward_scaled"), reward, rtol=1e-6)
+    np.testing.assert_allclose(values("/eval/sim1_worst_psd_pct"), worst, rtol=1e-6)
