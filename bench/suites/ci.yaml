@@ -69,3 +69,7 @@ floors:
   # the robust clone (measured 2026-12-13, 10 s records: fir/sim1 worst peak 55.6 %, rig/sim1 48.9 %; rig = emulated)
   - {controller: ddpg-dr, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 45}
   - {controller: ddpg-dr, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 40}
+  # pure RL (session 17; 10 s records, emulated on rig): fir/sim1 worst peak 87.3 %, mean RMS 68.9 %; rig/sim1 worst peak 83.7 %
+  - {controller: reinforce, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 77}
+  - {controller: reinforce, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 58}
+  - {controller: reinforce, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 70}

@@ -6,7 +6,7 @@
 # shielded at 0.9998 on `fir`. 64,000,000 plant-steps (10,000 updates) x 3 training seeds. The actor file keeps
 # the best periodic sim1 evaluation (every 2.56 M plant-steps, exciter seeds 1000+): model selection on the
 # test tones, reported as such, as for every trained arm here.
-#   avcbench bench reinforce     (resumable; 34 min with --jobs 2 on the 2-core AMD EPYC VM, session 17)
+#   avcbench bench reinforce     (resumable; 27 min with --jobs 2 on the 2-core AMD EPYC VM, session 17)
 description: >-
   REINFORCE on `fir` (`agents/reinforce.py`): the score-function policy gradient of the Gaussian exploration
   policy from the near-zero actor (no teacher, no critic network, no replay), 300-sample returns against the
