@@ -282,8 +282,4 @@ def train(cfg: ReinforceConfig, out, resume: bool = False, progress: bool = True
     prov = finish()
     if shield is not None:
         shield.report()
-    return {"agent": AGENT, "checkpoint": str(out), "actor_file": str(C.actor_file_for(out)), "plant_steps": steps,
-            "updates": updates, "wall_s": wall(), "steps_per_s": steps / max(wall(), 1e-9),
-            "updates_per_s": updates / max(wall(), 1e-9), "reward_scale": scale, "time_to_threshold": time_to_threshold,
-            "best_eval": best["eval"], "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"],
-            "shield": shield.summary() if shield is not None else None}
+    return C.run_summary(AGENT, out, steps, updates, wall(), scale, time_to_threshold, best, evals, prov, shield)

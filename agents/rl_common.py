@@ -1492,11 +1492,17 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     prov = write_actor()
     if shield is not None:
         shield.report()
-    return {"agent": agent, "checkpoint": str(out), "actor_file": str(actor_file_for(out)),
-            "plant_steps": steps, "updates": updates, "wall_s": wall(), "steps_per_s": steps / max(wall(), 1e-9),
-            "updates_per_s": updates / max(wall(), 1e-9), "reward_scale": scale,
-            "time_to_threshold": time_to_threshold, "best_eval": best["eval"],
-            "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"],
+    return run_summary(agent, out, steps, updates, wall(), scale, time_to_threshold, best, evals, prov, shield)
+
+
+def run_summary(agent: str, out, steps: int, updates: int, wall_s: float, scale: float, time_to_threshold,
+                best: dict, evals: list, prov: dict, shield: "StabilityShield | None") -> dict:
+    """What every agent's ``train`` returns (``avcbench train --json``): files, counters, rates, the
+    best and the last periodic evaluation, the selection and the shield's count."""
+    return {"agent": agent, "checkpoint": str(out), "actor_file": str(actor_file_for(out)), "plant_steps": steps,
+            "updates": updates, "wall_s": wall_s, "steps_per_s": steps / max(wall_s, 1e-9),
+            "updates_per_s": updates / max(wall_s, 1e-9), "reward_scale": scale, "time_to_threshold": time_to_threshold,
+            "best_eval": best["eval"], "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"],
             "shield": shield.summary() if shield is not None else None}
 
 
