@@ -65,6 +65,9 @@ class CommonConfig:
     ``loop_shield``). Pure DDPG's collapse is a step across the stability boundary out of band, where
     the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
     loop_check_every: int = 100
+    loop_model: str = ""
+    """The FIR model the shield linearises the loop on ("": the training plant). A ``perturbed:TIER``
+    family is not one model: name its nominal, ``fir``, the model every controller here is designed on."""
     """Updates between two shield checks (each costs ~0.5 s)."""
     loop_shield: str = "rollback"
     """What the shield does to a step across: "rollback" (the last accepted weights; the actor's Adam
@@ -813,10 +816,12 @@ class StabilityShield:
             raise BadInput(f"loop_shield must be one of {', '.join(map(repr, SHIELDS))}, got {cfg.loop_shield!r}")
         if cfg.loop_shield.startswith("tangent") and getattr(cfg, "loop_linearise_at", "zero") != "zero":
             raise BadInput(f"loop_shield={cfg.loop_shield!r} linearises at obs = 0 (loop_linearise_at='zero')")
+        model = getattr(cfg, "loop_model", "") or cfg.plant
         try:
-            self.weights = design_model_weights(cfg.plant)
+            self.weights = design_model_weights(model)
         except Exception as exc:
-            raise BadInput(f"loop_radius_max needs an FIR training plant; {cfg.plant!r}: {exc}") from None
+            raise BadInput(f"loop_radius_max needs an FIR model to check the loop on; {model!r}: {exc} "
+                           "(set loop_model, e.g. loop_model=fir, or loop_radius_max=0)") from None
         if getattr(cfg, "loop_linearise_at", "zero") not in LINEARISE_AT:
             raise BadInput(f"loop_linearise_at must be one of {', '.join(map(repr, LINEARISE_AT))}, "
                            f"got {cfg.loop_linearise_at!r}")

@@ -151,3 +151,19 @@ def test_train_command_refuses_an_unknown_gradient_with_exit_status_2(tmp_path):
                         "--out", str(tmp_path / "x.ckpt")], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and "gradient must be one of" in p.stderr
     assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_domain_randomised_reinforce_shields_on_the_nominal_model_it_is_told(tmp_path):
+    """On ``perturbed:easy`` (a member per row) the shield has no single model to check the loop on:
+    refused with a hint, and with ``loop_model=fir`` the run trains and its shield held every step
+    (a bound below the start's radius, as above, keeps the initial actor)."""
+    with pytest.raises(BadInput, match="set loop_model"):
+        _train(tmp_path, plant="perturbed:easy")
+    res, out, cfg = _train(tmp_path, plant="perturbed:easy", loop_model="fir", select="final")
+    assert res["plant_steps"] == 1920 and res["shield"]["across"] == 0
+    assert load_actor(C.actor_file_for(out))[1]["provenance"]["plant"] == "perturbed:easy"
+    _, out, cfg = _train(tmp_path, plant="perturbed:easy", loop_model="fir", select="final", loop_radius_max=0.5,
+                         loop_check_every=1)
+    torch.manual_seed(0)
+    start = C.make_actor(cfg)          # before load_actor, whose module draws from the RNG too
+    assert actor_hash(load_actor(C.actor_file_for(out))[0]) == actor_hash(start)
