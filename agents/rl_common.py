@@ -913,9 +913,9 @@ class StabilityShield:
             self.opt.state.clear()
             for g in self.opt.param_groups:
                 g["lr"] *= 0.5
-        lr = self.opt.param_groups[0]["lr"] if self.opt is not None else float("nan")
+        lr = f", actor lr now {self.opt.param_groups[0]['lr']:.3g}" if self.opt is not None else ""
         self.log(f"[shield] update {updates}: loop radius {r:.4f} > {cfg.loop_radius_max}; back to the last "
-                 f"accepted actor, actor lr now {lr:.3g} (rollback {self.rollbacks})")
+                 f"accepted actor{lr} (rollback {self.rollbacks})")
 
     def summary(self) -> dict:
         """This run's steps across the bound (since the start or the last resume), by what became of
