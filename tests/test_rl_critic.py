@@ -236,7 +236,7 @@ def test_the_stability_shield_takes_back_a_step_across_the_boundary():
                         "part was kept of 0, none of 0, back to the last accepted actor 1")
     last_weight = [k for k in start if k.endswith("weight")][-1]     # the output layer's
     assert torch.equal(shield.safe[last_weight], out.weight)
-    with pytest.raises(BadInput, match="FIR training plant"):
+    with pytest.raises(BadInput, match="needs an FIR model to check the loop on; .rig.*set loop_model"):
         StabilityShield(actor, opt, DDPGConfig(plant="rig", loop_radius_max=0.99), log=said.append)
 
 
