@@ -11,7 +11,7 @@ description: >-
   perturbation tier (fixed seed lists; member k is scored with exciter seed k), 10 s scored after 2 s.
   `ddpg-crn-g99-aos1-b256-r9998@fir` is the paper's DDPG trained from zero on `fir` (no teacher; 3
   training seeds, the recipe of leaderboard/pure-ddpg.md); the other learning agents are the shipped
-  policies.
+  policies (`reinforce`: pure RL, seed 0 of leaderboard/reinforce.md).
 
 require_all: false
 
@@ -30,7 +30,7 @@ evaluation: {seconds: 10, warmup: 2, model: fir}
 
 grids:
   - controllers: &controllers [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr,
-                               ddpg-crn-g99-aos1-b256-r9998@fir]
+                               reinforce, ddpg-crn-g99-aos1-b256-r9998@fir]
     plants: [fir]
     scenarios: [sim1, exp2, noise]
     seeds: [0]
