@@ -226,4 +226,5 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
     prov = finish()
     if shield is not None:
         shield.report()
-    return C.run_summary(AGENT, out, steps, updates, wall(), scale, time_to_threshold, best, evals, prov, shield)
+    return C.run_summary(AGENT, out, steps, updates, wall(), scale, time_to_threshold, best, evals, prov, shield,
+                         curve.rows)

@@ -35,6 +35,7 @@ from torch import nn
 from agents.mlp import HISTORY, OBS_DIM, ActorMLP
 from plants.errors import BadInput
 from plants.machine import machine_info
+from plants.scenarios import PAPER_SIM1_PEAK_RED_PCT, PAPER_SIM1_RMS_RED_PCT
 
 N_ACT = 4
 CKPT_FORMAT = "avcbench-train-ckpt-v1"
@@ -1401,7 +1402,8 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                            f"of {cfg.select_members} {cfg.select_plant} members 1000+) at {best['steps']} plant-steps")),
                           updates_at_selection=int(sel_upd), actor_moved_by_rl=bool(sel_upd > warm),
                           selected_eval=best["eval"] if state is not None else (evals[-1][1] if evals else None),
-                          time_to_threshold=time_to_threshold, **parts.get("provenance", {}))
+                          time_to_threshold=time_to_threshold, time_to_tables=time_to_tables(evals, curve.rows),
+                          **parts.get("provenance", {}))
         save_actor(actor_file_for(out), shipped, agent, prov)
         curve.write(out.with_suffix(""))
         return prov
@@ -1497,16 +1499,41 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
     prov = write_actor()
     if shield is not None:
         shield.report()
-    return run_summary(agent, out, steps, updates, wall(), scale, time_to_threshold, best, evals, prov, shield)
+    return run_summary(agent, out, steps, updates, wall(), scale, time_to_threshold, best, evals, prov, shield,
+                       curve.rows)
+
+
+def meets_paper_tables(ev: dict) -> bool:
+    """Whether a ``quick_eval`` of sim1 meets every cell of the paper's Tables 1 and 2 (quoted): each
+    sensor's RMS reduction and each (sensor, tone) PSD-peak reduction at least the paper's, loop stable."""
+    if not ev.get("stable", False) or np.shape(ev.get("psd_red_pct")) != (4, 3):
+        return False
+    rms_ok = all(r >= t for r, t in zip(ev["rms_red_pct"], PAPER_SIM1_RMS_RED_PCT))
+    return rms_ok and all(p >= t for row, trow in zip(ev["psd_red_pct"], PAPER_SIM1_PEAK_RED_PCT)
+                          for p, t in zip(row, trow))
+
+
+def time_to_tables(evals: list, curve_rows: list) -> dict | None:
+    """The first periodic evaluation (``evals``: [(plant_steps, quick_eval dict)]) that meets every cell
+    of Tables 1 and 2 (``meets_paper_tables``), as {"plant_steps", "wall_s"} (the wall time from the
+    learning curve's row of that evaluation), or None."""
+    wall = {r["plant_steps"]: r["wall_s"] for r in curve_rows if r.get("sim1_worst_psd_pct", "") != ""}
+    for steps, ev in evals:
+        if meets_paper_tables(ev):
+            return {"plant_steps": int(steps), "wall_s": wall.get(steps)}
+    return None
 
 
 def run_summary(agent: str, out, steps: int, updates: int, wall_s: float, scale: float, time_to_threshold,
-                best: dict, evals: list, prov: dict, shield: "StabilityShield | None") -> dict:
+                best: dict, evals: list, prov: dict, shield: "StabilityShield | None", curve_rows: list = ()) -> dict:
     """What every agent's ``train`` returns (``avcbench train --json``): files, counters, rates, the
-    best and the last periodic evaluation, the selection and the shield's count."""
+    best and the last periodic evaluation, the selection, the shield's count, and when the periodic
+    evaluations first met the worst cells of the paper's tables (``time_to_threshold``: worst PSD-peak
+    >= 62.24 %, every RMS >= 49.1 %) and every cell of them (``time_to_tables``)."""
     return {"agent": agent, "checkpoint": str(out), "actor_file": str(actor_file_for(out)), "plant_steps": steps,
             "updates": updates, "wall_s": wall_s, "steps_per_s": steps / max(wall_s, 1e-9),
             "updates_per_s": updates / max(wall_s, 1e-9), "reward_scale": scale, "time_to_threshold": time_to_threshold,
+            "time_to_tables": time_to_tables(evals, list(curve_rows)),
             "best_eval": best["eval"], "final_eval": evals[-1][1] if evals else None, "selected": prov["selected"],
             "shield": shield.summary() if shield is not None else None}
 
@@ -1590,7 +1617,8 @@ def write_run(out: str | Path, agent: str, cfg, modules: dict, extra: dict, acto
     use_best = cfg.select != "final" and best["state"] is not None
     shipped.load_state_dict(best["state"] if use_best else actor.state_dict())
     prov = provenance(agent, cfg, wall_s, steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
-                      if use_best else "final"), time_to_threshold=time_to_threshold, **more)
+                      if use_best else "final"), time_to_threshold=time_to_threshold,
+                      time_to_tables=time_to_tables(extra.get("evals", []), curve.rows), **more)
     save_actor(actor_file_for(out), shipped, agent, prov)
     curve.write(Path(out).with_suffix(""))
     return prov

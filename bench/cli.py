@@ -13,7 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("bench.commands.demo", "Identify the FIR plant, evaluate every controller on sim1 (fir and rig), write runs/demo/."),
     "identify": ("bench.commands.identify", "Identify the 5-in/4-out FIR plant from measurement files."),
     "evaluate": ("bench.commands.evaluate", "Run a controller in closed loop on a plant under a scenario and score it."),
-    "train": ("bench.commands.train", "Train an RL agent (ddpg, td3, sac, ppo) on a plant."),
+    "train": ("bench.commands.train", "Train an RL agent (ddpg, td3, sac, ppo, reinforce) on a plant."),
     "export": ("bench.commands.export", "Export a controller as a C99 kernel with test bench and benchmark."),
     "diagnose": ("bench.commands.diagnose", "Find what a linear FIR model leaves unexplained in a measurement, and add it."),
     "bench": ("bench.commands.bench", "Run a benchmark suite and write the leaderboard."),

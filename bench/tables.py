@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from plants.scenarios import PAPER_SIM1_PEAK_RED_PCT, PAPER_SIM1_RMS_RED_PCT
+
 
 def _fmt(v, spec=".2f"):
     return "n/a" if v is None else format(v, spec)
@@ -59,10 +61,9 @@ def format_result(result: dict, markdown: bool = False) -> str:
 def paper_reference_rows() -> dict:
     """The paper's own DDPG numbers (quoted, not measured), Simulation #1 and Experiments #1-#3."""
     return {
-        "sim1": {"rms_reduction_pct": [57.65, 45.21, 57.36, 49.10],
-                 "peak_reduction_pct": {1: [88.24, 82.13, 63.95], 2: [72.77, 73.18, 62.24],
-                                        3: [93.71, 63.97, 74.42], 4: [75.95, 79.64, 64.15]},
-                 "worst_peak_pct": 62.24},
+        "sim1": {"rms_reduction_pct": list(PAPER_SIM1_RMS_RED_PCT),
+                 "peak_reduction_pct": {s + 1: list(row) for s, row in enumerate(PAPER_SIM1_PEAK_RED_PCT)},
+                 "worst_peak_pct": min(min(row) for row in PAPER_SIM1_PEAK_RED_PCT)},
         "exp1": {"rms_reduction_pct": [66.26, 39.23, 63.78, 45.52], "worst_peak_pct": 47.49},
         "exp2": {"rms_reduction_pct": [69.60, 40.94, 64.35, 51.32], "worst_peak_pct": 24.59},
         "exp3": {"rms_reduction_pct": [55.02, 44.98, 52.28, 32.10], "worst_peak_pct": 52.53},

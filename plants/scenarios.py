@@ -21,6 +21,10 @@ from plants.errors import BadInput
 
 SIM1_TONES_HZ = (52.0, 55.0, 58.0)
 SIM1_AMPS_V = (0.40, 0.12, 0.36)
+# The paper's DDPG in Simulation #1 on its identified FIR plant (quoted, not measured): Table 1, RMS
+# reduction % per sensor, and Table 2, PSD-peak reduction % per sensor (rows) at SIM1_TONES_HZ (columns).
+PAPER_SIM1_RMS_RED_PCT = (57.65, 45.21, 57.36, 49.10)
+PAPER_SIM1_PEAK_RED_PCT = ((88.24, 82.13, 63.95), (72.77, 73.18, 62.24), (93.71, 63.97, 74.42), (75.95, 79.64, 64.15))
 EXP2_TONES_HZ = (53.0, 56.0, 59.0)
 EXP2_AMPS_V = (0.30, 0.14, 0.32)
 EXP3_AMPS_V = (0.10, 0.30, 0.08)

@@ -88,6 +88,7 @@ def test_reinforce_trains_end_to_end_and_writes_what_the_other_agents_write(tmp_
     losses = [r["loss_actor"] for r in rows if r["loss_actor"] != ""]
     assert len(losses) >= 2 and len(set(np.round(losses, 9))) > 1
     assert meta["agent"] == "reinforce" and meta["provenance"]["seed"] == 0
+    assert res["time_to_tables"] is None and meta["provenance"]["time_to_tables"] is None   # 12 updates meet none
     assert out.with_suffix(".curve.csv").is_file() and out.with_suffix(".curve.png").is_file()
     assert res["shield"] == {"across": 0, "tangent": 0, "part": 0, "none": 0, "rollback": 0}
 

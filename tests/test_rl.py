@@ -48,6 +48,8 @@ def test_each_agent_trains_end_to_end_and_its_loss_moves(agent, tmp_path):
     assert len(crit) >= 2 and len(set(np.round(crit, 9))) > 1
     _, meta = load_actor(C.actor_file_for(out))
     assert meta["agent"] == agent and meta["provenance"]["seed"] == 0
+    # the summary and the provenance say when the tables were met: a few hundred steps meet none
+    assert res["time_to_tables"] is None and meta["provenance"]["time_to_tables"] is None
     from plants.machine import machine_info
     assert meta["provenance"]["machine"] == machine_info()  # trainings are bit-reproducible per CPU only
     assert out.with_suffix(".curve.csv").is_file() and out.with_suffix(".curve.png").is_file()
@@ -285,6 +287,25 @@ def test_robust_selection_scores_the_worst_of_nominal_and_the_selection_members(
     assert C.selection_score({**nominal, "select": members}) == 12.5
     assert C.selection_score({**nominal, "select": {**members, "stable": False}}) == -np.inf
     assert C.selection_score({**nominal, "rms_red_pct": [40.0, -1.0, 42.0, 43.0]}) == -np.inf
+
+
+def test_time_to_tables_is_the_first_evaluation_that_meets_every_cell_of_the_papers_tables_1_and_2():
+    from plants.scenarios import PAPER_SIM1_PEAK_RED_PCT, PAPER_SIM1_RMS_RED_PCT
+
+    cells = np.array(PAPER_SIM1_PEAK_RED_PCT)
+    exact = {"stable": True, "rms_red_pct": list(PAPER_SIM1_RMS_RED_PCT), "psd_red_pct": cells.tolist()}
+    assert C.meets_paper_tables(exact)                                        # the paper's own figures meet it
+    one_short = cells.copy()
+    one_short[2, 0] -= 0.01                                                   # sensor 3 at 52 Hz: 93.70 < 93.71
+    assert not C.meets_paper_tables({**exact, "psd_red_pct": one_short.tolist()})
+    assert not C.meets_paper_tables({**exact, "rms_red_pct": [99.0, 45.2, 99.0, 99.0]})   # sensor 2 below 45.21
+    assert not C.meets_paper_tables({**exact, "stable": False})
+    high = {**exact, "rms_red_pct": [90.0] * 4, "psd_red_pct": (cells + 5).tolist()}
+    evals = [(100, {**exact, "psd_red_pct": one_short.tolist()}), (200, high), (300, exact)]
+    rows = [{"plant_steps": 100, "wall_s": 1.5, "sim1_worst_psd_pct": 1.0}, {"plant_steps": 150, "wall_s": 2.0},
+            {"plant_steps": 200, "wall_s": 3.25, "sim1_worst_psd_pct": 2.0}]
+    assert C.time_to_tables(evals, rows) == {"plant_steps": 200, "wall_s": 3.25}
+    assert C.time_to_tables(evals[:1], rows) is None
 
 
 def test_teacher_options_reach_the_cloned_teacher():

@@ -104,5 +104,10 @@ def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_fil
     result = mod.train(cfg, out, resume=resume, progress=not quiet, rerun=rerun_file)
     info(f"wrote {result['checkpoint']}, {result['actor_file']} ({result['wall_s']:.0f} s, "
          f"{result['steps_per_s']:.3g} steps/s, {result['updates_per_s']:.3g} updates/s)")
+
+    def when(t):
+        return "never" if t is None else f"{t['plant_steps'] / 1e6:.2f} M plant-steps, {t['wall_s']} s"
+    info(f"periodic sim1 evaluations: the paper's worst cells (peak >= 62.24 %, RMS >= 49.1 %) first met at "
+         f"{when(result.get('time_to_threshold'))}; every cell of Tables 1 and 2 at {when(result.get('time_to_tables'))}")
     if as_json:
         emit_json(result)

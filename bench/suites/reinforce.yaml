@@ -9,7 +9,7 @@
 # A second arm changes one setting, the policy's white drive noise 0.1 V -> 0.03 V (session 18): the noise is
 # also what the training cost penalises, so it sets how far the loop's gain goes (see the page and
 # agents/policies/README.md, "The drive noise sets the ceiling").
-#   avcbench bench reinforce     (resumable; 27 min with --jobs 2 on the 2-core AMD EPYC VM, session 17, per arm)
+#   avcbench bench reinforce     (resumable; 40 min with --jobs 2 on the 2-core AMD EPYC VM for both arms, session 18)
 description: >-
   REINFORCE on `fir` (`agents/reinforce.py`): the score-function policy gradient of the Gaussian exploration
   policy from the near-zero actor (no teacher, no critic network, no replay), 300-sample returns against the
