@@ -52,9 +52,12 @@ def make_agent(cfg: DDPGConfig, init_state: dict | None = None) -> dict:
             "opt_actor": opt_actor, "opt_critic": opt_critic}
 
 
+check_config = C.check_config
+"""Refuse bad settings before anything runs (``BadInput``): DDPG has no checks beyond the common ones."""
+
+
 def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
-    if int(cfg.actor_every) < 1:
-        raise C.BadInput(f"actor_every must be >= 1 (critic steps per actor step), got {cfg.actor_every}")
+    check_config(cfg)
     C.seed_everything(cfg.seed, cfg.threads)
     init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
     a = make_agent(cfg, init_state)
@@ -71,14 +74,17 @@ def train(cfg: DDPGConfig, out, resume: bool = False, progress: bool = True, log
     def update(batch) -> dict:
         # --- the algorithm: critic to the TD(0) target, actor up the critic's gradient, targets soft ---
         n_upd[0] += 1
+        actor_steps = n_upd[0] > cfg.critic_warmup_updates and n_upd[0] % cfg.actor_every == 0
         td = loss(batch)
         a["opt_critic"].zero_grad()
         a["opt_actor"].zero_grad()
-        (td["loss_value"] + td["loss_actor"]).backward()
+        # the actor's loss reads the critic through detached parameters, so it never moves the critic:
+        # back-propagate it only at the updates where the actor steps
+        (td["loss_value"] + td["loss_actor"] if actor_steps else td["loss_value"]).backward()
         torch.nn.utils.clip_grad_norm_(a["critic"].parameters(), cfg.grad_clip)
-        torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip)
         a["opt_critic"].step()
-        if n_upd[0] > cfg.critic_warmup_updates and n_upd[0] % cfg.actor_every == 0:
+        if actor_steps:
+            torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip)
             a["opt_actor"].step()
         a["updater"].step()
         return {"actor": float(td["loss_actor"].detach()), "critic": float(td["loss_value"].detach())}

@@ -104,9 +104,14 @@ def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
     return {"actor": mean, "policy": policy, "value": value, "adv": adv, "loss": loss, "opt": opt}
 
 
+check_config = C.check_config
+"""Refuse bad settings before anything runs (``BadInput``): PPO has no checks beyond the common ones."""
+
+
 def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    check_config(cfg)
     out = Path(out)
     log = log or (lambda m: print(m, file=sys.stderr))
     C.seed_everything(cfg.seed, cfg.threads)

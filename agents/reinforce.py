@@ -98,7 +98,9 @@ class ReinforceConfig(C.CommonConfig):
 
 
 def check_config(cfg: ReinforceConfig) -> None:
-    """Refuse settings the loop cannot run (``BadInput``, one line each)."""
+    """Refuse settings the loop cannot run (``BadInput``, one line each): the common checks, then
+    REINFORCE's own."""
+    C.check_config(cfg)
     if cfg.gradient not in GRADIENTS:
         raise BadInput(f"gradient must be one of {', '.join(map(repr, GRADIENTS))}, got {cfg.gradient!r}")
     if cfg.window_steps < 1 or cfg.horizon < 1:

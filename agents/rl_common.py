@@ -66,10 +66,10 @@ class CommonConfig:
     ``loop_shield``). Pure DDPG's collapse is a step across the stability boundary out of band, where
     the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
     loop_check_every: int = 100
+    """Updates between two shield checks (each costs ~0.5 s)."""
     loop_model: str = ""
     """The FIR model the shield linearises the loop on ("": the training plant). A ``perturbed:TIER``
     family is not one model: name its nominal, ``fir``, the model every controller here is designed on."""
-    """Updates between two shield checks (each costs ~0.5 s)."""
     loop_shield: str = "rollback"
     """What the shield does to a step across: "rollback" (the last accepted weights; the actor's Adam
     state cleared and its lr halved, for agents with an actor optimizer of their own) or "project" (the
@@ -298,6 +298,74 @@ def require_groups(cfg: CommonConfig, option: str) -> None:
     if not (cfg.exciter_groups and cfg.num_envs // cfg.exciter_groups >= 2):
         raise BadInput(f"{option} needs exciter_groups with >= 2 rows each (num_envs {cfg.num_envs}, "
                        f"exciter_groups {cfg.exciter_groups})")
+
+
+_POS_INT = ("num_envs", "episode_steps", "total_steps", "threads", "loop_check_every", "batch_size",
+            "buffer_size", "updates_per_step", "n_step", "rollout_steps", "epochs", "minibatch", "policy_delay",
+            "actor_every", "window_steps", "horizon", "bc_rows", "bc_steps", "select_members")
+_NONNEG_INT = ("seed", "random_tones", "exciter_groups", "learning_starts", "critic_warmup_updates",
+               "explore_anneal_steps", "eval_every_steps", "curve_every_steps", "bc_epochs", "bc_dagger_rounds")
+_POS = ("obs_scale", "eval_seconds", "critic_head_scale", "bc_embed_scale", "grad_clip", "init_std",
+        "alpha_init", "clip_epsilon")
+_NONNEG = ("train_sensor_noise_v", "explore_white_v", "explore_sigma_init_v", "explore_sigma_end_v",
+           "policy_noise_v", "noise_clip_v", "effort_weight", "max_wall_s", "bc_probe_v", "bc_ridge",
+           "critic_coeff", "checkpoint_every_s", "actor_obs_scale", "lr", "lr_actor", "lr_critic", "lr_alpha",
+           "lr_end", "bc_lr", "loop_restore_radius")
+_UNIT = {"gamma": (False, True), "tau": (False, True), "gae_lambda": (True, True),
+         "lr_end_fraction": (True, True), "loop_radius_max": (True, True)}   # (0 allowed, 1 allowed)
+_CHOICES = {"select": ("final", "sim1-worst-psd"), "loss_function": ("smooth_l1", "l2", "l1")}
+_PLANTS = ("plant", "eval_plant", "loop_model", "select_plant", "bc_plant")
+
+
+def check_config(cfg) -> None:
+    """Refuse a setting of the wrong type or out of its range, before anything runs: ``BadInput`` naming
+    the setting and what it accepts (``avcbench train`` exits 2 with it). Agents add their own checks."""
+    from plants.registry import parse_plant_name
+
+    defaults = {f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())
+                for f in dataclasses.fields(cfg)}
+    for name, default in defaults.items():
+        v = getattr(cfg, name)
+        if name == "reward_scale":
+            if v != "auto" and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
+                raise BadInput(f"reward_scale must be 'auto' or a number > 0, got {v!r}")
+            continue
+        if isinstance(default, bool):
+            ok, what = isinstance(v, bool), "true or false"
+        elif isinstance(default, int):
+            ok, what = isinstance(v, int) and not isinstance(v, bool), "an integer"
+        elif isinstance(default, float):
+            ok, what = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), "a number"
+        elif isinstance(default, str):
+            ok, what = isinstance(v, str), "a string"
+        elif isinstance(default, tuple):
+            ok, what = isinstance(v, (list, tuple)) and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v), "a list of numbers"
+        elif isinstance(default, dict):
+            ok, what = isinstance(v, dict), "a mapping"
+        else:
+            continue
+        if not ok:
+            raise BadInput(f"{name} must be {what}, got {v!r}")
+        bad = ((name in _POS_INT and v < 1 and ">= 1") or (name in _NONNEG_INT and v < 0 and ">= 0")
+               or (name in _POS and not v > 0 and "> 0") or (name in _NONNEG and v < 0 and ">= 0"))
+        if name in _UNIT:
+            zero, one = _UNIT[name]
+            if not ((0 < v or (zero and v == 0)) and (v < 1 or (one and v == 1))):
+                bad = f"in {'[' if zero else '('}0, 1{']' if one else ')'}"
+        if name in _CHOICES and v not in _CHOICES[name]:
+            bad = f"one of {', '.join(map(repr, _CHOICES[name]))}"
+        if bad:
+            raise BadInput(f"{name} must be {bad}, got {v!r}")
+        if name in _PLANTS and v:
+            parse_plant_name(v)
+    if not cfg.hidden or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in cfg.hidden):
+        raise BadInput(f"hidden must be a non-empty list of layer widths >= 1, got {list(cfg.hidden)!r}")
+    if cfg.exciter_groups and cfg.num_envs % cfg.exciter_groups:
+        raise BadInput(f"exciter_groups must be 0 or a divisor of num_envs {cfg.num_envs}, got {cfg.exciter_groups}")
+    band = getattr(cfg, "explore_band_hz", None)
+    if band is not None and not (len(band) == 2 and 0 <= band[0] < band[1] <= 500.0):
+        raise BadInput(f"explore_band_hz must be [low, high] with 0 <= low < high <= 500 Hz, got {list(band)!r}")
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):

@@ -92,15 +92,22 @@ def make_agent(cfg: SACConfig, init_state: dict | None = None) -> dict:
             "opt_actor": opt_actor, "opt_critic": opt_critic, "opt_alpha": opt_alpha}
 
 
-def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
-    from torchrl.modules import TanhNormal
-
+def check_config(cfg: SACConfig) -> None:
+    """Refuse bad settings before anything runs (``BadInput``): the common checks, and the off-policy
+    agents' exploration settings, which SAC does not use."""
+    C.check_config(cfg)
     base = C.OffPolicyConfig()
     ignored = sorted(f.name for f in dataclasses.fields(base) if f.name.startswith("explore_")
                      and getattr(cfg, f.name) != getattr(base, f.name))
     if ignored:   # SAC explores by sampling its own policy: an exploration setting would be silently dropped
         raise C.BadInput(f"sac explores by its own policy (init_std, target_entropy); {', '.join(ignored)} "
                          f"do(es) not apply to it")
+
+
+def train(cfg: SACConfig, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
+    from torchrl.modules import TanhNormal
+
+    check_config(cfg)
     C.seed_everything(cfg.seed, cfg.threads)
     init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
     a = make_agent(cfg, init_state)

@@ -71,7 +71,12 @@ def make_agent(cfg: TD3Config, init_state: dict | None = None) -> dict:
     return {"actor": actor, "loss": loss, "updater": updater, "opt_actor": opt_actor, "opt_critic": opt_critic}
 
 
+check_config = C.check_config
+"""Refuse bad settings before anything runs (``BadInput``): TD3 has no checks beyond the common ones."""
+
+
 def train(cfg: TD3Config, out, resume: bool = False, progress: bool = True, log=None, rerun=None) -> dict:
+    check_config(cfg)
     C.seed_everything(cfg.seed, cfg.threads)
     init_state, prov_extra, pre_wall_s = C.warm_start(cfg, resume, log)
     a = make_agent(cfg, init_state)

@@ -487,6 +487,84 @@ def test_ddpg_actor_every_holds_the_actor_between_its_steps(tmp_path):
         _train("ddpg", tmp_path, actor_every=0)
 
 
+AGENT_CONFIGS = {"ddpg": ("agents.ddpg", "DDPGConfig"), "td3": ("agents.td3", "TD3Config"),
+                 "sac": ("agents.sac", "SACConfig"), "ppo": ("agents.ppo", "PPOConfig"),
+                 "reinforce": ("agents.reinforce", "ReinforceConfig")}
+
+
+def _config(agent, **kw):
+    import importlib
+
+    mod_name, cls = AGENT_CONFIGS[agent]
+    mod = importlib.import_module(mod_name)
+    return mod, getattr(mod, cls)(**kw)
+
+
+@pytest.mark.parametrize("agent", list(AGENT_CONFIGS))
+@pytest.mark.parametrize("setting, message", [
+    (dict(gamma=2.0), r"gamma must be in \(0, 1\], got 2.0"),
+    (dict(gamma="abc"), "gamma must be a number, got 'abc'"),
+    (dict(gamma=float("nan")), "gamma must be a number"),
+    (dict(num_envs=0), "num_envs must be >= 1, got 0"),
+    (dict(threads=0), "threads must be >= 1"),
+    (dict(hidden=(200, 0)), "hidden must be a non-empty list of layer widths"),
+    (dict(hidden=()), "hidden must be a non-empty list"),
+    (dict(reward_scale=-1.0), "reward_scale must be 'auto' or a number > 0"),
+    (dict(exciter_groups=3), "exciter_groups must be 0 or a divisor of num_envs 64, got 3"),
+    (dict(select="best"), "select must be one of 'final', 'sim1-worst-psd'"),
+    (dict(eval_plant="nosuch"), "unknown plant 'nosuch'"),
+    (dict(actor_bias=1), "actor_bias must be true or false, got 1"),
+])
+def test_every_agent_refuses_a_setting_of_the_wrong_type_or_range_naming_it(agent, setting, message):
+    mod, cfg = _config(agent, **setting)
+    with pytest.raises(BadInput, match=message):
+        mod.check_config(cfg)
+
+
+@pytest.mark.parametrize("agent, setting, message", [
+    ("ddpg", dict(tau=0.0), r"tau must be in \(0, 1\]"), ("ddpg", dict(batch_size=0), "batch_size must be >= 1"),
+    ("ddpg", dict(n_step=0), "n_step must be >= 1"), ("ddpg", dict(buffer_size=0), "buffer_size must be >= 1"),
+    ("ddpg", dict(lr_actor=-1e-5), "lr_actor must be >= 0"), ("ddpg", dict(loss_function="huber"), "loss_function"),
+    ("ddpg", dict(explore_band_hz=(60.0, 50.0)), "explore_band_hz must be"),
+    ("ddpg", dict(loop_radius_max=1.5), r"loop_radius_max must be in \[0, 1\]"),
+    ("td3", dict(policy_delay=0), "policy_delay must be >= 1"), ("sac", dict(alpha_init=0.0), "alpha_init must be > 0"),
+    ("ppo", dict(gae_lambda=1.5), r"gae_lambda must be in \[0, 1\]"), ("ppo", dict(epochs=0), "epochs must be >= 1"),
+    ("ppo", dict(clip_epsilon=0.0), "clip_epsilon must be > 0"),
+    ("reinforce", dict(lr_end_fraction=2.0), "lr_end_fraction must be in"),
+])
+def test_agent_specific_settings_out_of_range_are_refused(agent, setting, message):
+    mod, cfg = _config(agent, **setting)
+    with pytest.raises(BadInput, match=message):
+        mod.check_config(cfg)
+
+
+def test_the_defaults_and_every_suite_arms_settings_pass_the_checks():
+    """The checks refuse nothing that the agents' defaults or the shipped suites train with."""
+    import yaml
+
+    n = 0
+    for suite in sorted((ROOT / "bench" / "suites").glob("*.yaml")):
+        for name, spec in (yaml.safe_load(suite.read_text()).get("define") or {}).items():
+            train = spec.get("train") if isinstance(spec, dict) else None
+            if train:
+                mod, default = _config(train["agent"])
+                cls = type(default)
+                mod.check_config(C.config_from_dict(cls, {**(train.get("set") or {}), "plant": train["plant"]}))
+                n += 1
+    for agent in AGENT_CONFIGS:
+        mod, cfg = _config(agent)
+        mod.check_config(cfg)
+    assert n >= 20, n
+
+
+def test_train_command_refuses_a_bad_setting_before_it_starts_and_writes_nothing(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "ddpg", "--set", "gamma=2", "--steps", "100",
+                        "--out", str(tmp_path / "x.ckpt")], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == ["avcbench: error: gamma must be in (0, 1], got 2"]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_sac_refuses_the_exploration_settings_it_would_ignore(tmp_path):
     with pytest.raises(BadInput, match="explore_white_v do\\(es\\) not apply"):
         _train("sac", tmp_path, explore_white_v=0.1)

@@ -100,6 +100,7 @@ def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_fil
                            "leave it out, or train a new --out")
     else:
         cfg = cls(**kw)
+    mod.check_config(cfg)   # a bad setting is refused here, before the run is announced
     info(f"training {agent} on {plant}, seed {seed} -> {out}")
     result = mod.train(cfg, out, resume=resume, progress=not quiet, rerun=rerun_file)
     info(f"wrote {result['checkpoint']}, {result['actor_file']} ({result['wall_s']:.0f} s, "
