@@ -556,6 +556,10 @@ class _Parser:
                 if bad:
                     raise self.err(t.key_lines["set"], f"define.{label}.train.set: unknown {agent} setting(s) "
                                    f"{', '.join(bad)}")
+                try:
+                    _check_train_settings(agent, plant, steps, _jsonable(settings))
+                except BadInput as exc:
+                    raise self.err(t.key_lines["set"], f"define.{label}.train.set: {exc}") from None
                 sets = json.dumps(_jsonable(settings), sort_keys=True) if settings else ""
                 out[label] = (ControllerSpec(label, None, model, opts, TrainSpec(agent, plant, steps, sets),
                                              tuple(tseeds)), tl)
@@ -586,6 +590,17 @@ def _train_fields(agent: str) -> set:
 
     mod, cls = AGENTS[agent]
     return {f.name for f in dataclasses.fields(getattr(importlib.import_module(mod), cls))}
+
+
+def _check_train_settings(agent: str, plant: str, steps: int, settings: dict) -> None:
+    """The agent's own checks on an arm's settings (``check_config``: types and ranges), at load time,
+    so that a bad value stops the suite before any training rather than failing in a worker."""
+    from agents.rl_common import config_from_dict
+    from bench.commands.train import AGENTS
+
+    mod_name, cls = AGENTS[agent]
+    mod = importlib.import_module(mod_name)
+    mod.check_config(config_from_dict(getattr(mod, cls), {**settings, "plant": plant, "total_steps": steps}))
 
 
 def _jsonable(v):

@@ -202,6 +202,16 @@ def test_an_unknown_training_setting_is_refused(tmp_path):
     refused(p, 2, "unknown ddpg setting", "gama")
 
 
+def test_a_training_setting_out_of_its_range_is_refused_at_load_time(tmp_path):
+    p = write(tmp_path, """
+        define:
+          mine: {train: {agent: ddpg, plant: fir, steps: 10, seeds: [0], set: {gamma: 1.5}}}
+        grids:
+          - {controllers: [mine], plants: [fir], scenarios: [sim1]}
+        """)
+    refused(p, 2, "define.mine.train.set: gamma must be in (0, 1], got 1.5")
+
+
 def test_a_zero_training_budget_is_refused(tmp_path):
     p = write(tmp_path, """
         define:
