@@ -22,6 +22,8 @@ step follows instead the DPG direction an exact critic at that discount would gi
 
     .venv/bin/python experiments/rl14/actor_path.py MODE [STEPS] [LR] [DRIVE_V] [SEED] [EVERY] [GAMMA] [OUT] [INIT]
 
+DRIVE_V may be OUT_V/IN_V: white noise of OUT_V RMS outside 50-60 Hz and IN_V's density inside it.
+
 With OUT (the -mlp modes), the network with its final weights (at a stop on the bound: the step that
 passed it) is written as a policy file for ``avcbench evaluate`` (OUT '' writes nothing). With INIT, the descent starts
 from that actor file (a near-linear arm's, biases zero) instead of the arm's initial actor.
@@ -44,14 +46,18 @@ FS = 1000.0
 RADIUS_MAX = 0.9998
 
 
-def costs(drive_v: float):
-    """The training cost of the linear loop (exciter band + DRIVE_V white drive noise), sim1's tones."""
+def costs(drive_v: float, inband_v: float | None = None):
+    """The training cost of the linear loop (exciter band + DRIVE_V white drive noise), sim1's tones.
+    With ``inband_v`` the drive noise has that RMS density inside the exciter's 50-60 Hz band instead
+    (the same density per Hz as white noise of that RMS), and DRIVE_V's outside it."""
     w = design_model_weights("fir")
     fb, phi_t = setup(w)                                             # the exciter's band, its power
     g, x, zk = responses(w, fb)
     fw = np.linspace(0.0, FS / 2, 4001)                               # 0.125 Hz grid for the broadband term
     gw, _, zw = responses(w, fw)
     wn = torch.full((len(fw),), drive_v ** 2 / len(fw))
+    if inband_v is not None:
+        wn[torch.from_numpy((fw >= 50.0) & (fw <= 60.0))] = inband_v ** 2 / len(fw)
 
     def train_cost(j):
         c = sensor_power(j, g, x, zk, phi_t).sum()
@@ -72,7 +78,7 @@ def print_cells(jac: torch.Tensor, gt, xt, zt) -> None:
 
 
 def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int, gamma: float,
-         out: str | None = None, init: str | None = None) -> None:
+         out: str | None = None, init: str | None = None, inband_v: float | None = None) -> None:
     torch.set_default_dtype(torch.float32)   # exact_descent sets float64 on import; the actor is drawn
     torch.manual_seed(seed)                  # in float32, as `avcbench train --seed SEED` draws it
     cfg = OffPolicyConfig(actor_obs_scale=1.0)
@@ -83,7 +89,7 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
             raise SystemExit(f"{init}: the linearisation J = 2 W4 W3 W2 W1 needs zero biases and obs_scale 1")
         actor.load_state_dict(loaded.state_dict())
     torch.set_default_dtype(torch.float64)
-    w, train_cost, (gt, xt, zt, tone_w), (fb, phi_b, fw, wn) = costs(drive_v)
+    w, train_cost, (gt, xt, zt, tone_w), (fb, phi_b, fw, wn) = costs(drive_v, inband_v)
     ws = [m.weight.detach().clone().requires_grad_(True) for m in actor.net if isinstance(m, torch.nn.Linear)]
 
     def jac_of(ws):
@@ -97,7 +103,8 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
     opt = torch.optim.Adam(params, lr=lr) if mode.startswith("adam") else None
     t0 = sensor_power(torch.zeros(4, 200), gt, xt, zt, tone_w)
     p0 = train_cost(torch.zeros(4, 200)).item()
-    print(f"mode {mode}, lr {lr:g}, drive noise {drive_v:g} V, seed {seed}, bound {RADIUS_MAX}, "
+    print(f"mode {mode}, lr {lr:g}, drive noise {drive_v:g} V"
+          + ("" if inband_v is None else f" ({inband_v:g} V in 50-60 Hz)") + f", seed {seed}, bound {RADIUS_MAX}, "
           f"direction: {'the exact cost gradient' if gamma >= 1 else f'an exact gamma = {gamma:g} critic (DPG)'}")
     print(f"{'step':>6} {'|J|':>6} {'cost red %':>10}  sim1 RMS red % (4 sensors)  worst peak %   radius at Hz")
 
@@ -163,6 +170,8 @@ def main(mode: str, steps: int, lr: float, drive_v: float, seed: int, every: int
 
 if __name__ == "__main__":
     a = sys.argv[1:]
+    dv = (a[3] if len(a) > 3 else "0.1").split("/")     # DRIVE_V, or OUT_V/IN_V: IN_V inside 50-60 Hz
     main(a[0], int(a[1]) if len(a) > 1 else 2000, float(a[2]) if len(a) > 2 else 1e-5,
-         float(a[3]) if len(a) > 3 else 0.1, int(a[4]) if len(a) > 4 else 1, int(a[5]) if len(a) > 5 else 50,
-         float(a[6]) if len(a) > 6 else 1.0, (a[7] or None) if len(a) > 7 else None, a[8] if len(a) > 8 else None)
+         float(dv[0]), int(a[4]) if len(a) > 4 else 1, int(a[5]) if len(a) > 5 else 50,
+         float(a[6]) if len(a) > 6 else 1.0, (a[7] or None) if len(a) > 7 else None, (a[8] or None) if len(a) > 8 else None,
+         float(dv[1]) if len(dv) > 1 else None)
