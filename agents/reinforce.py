@@ -111,7 +111,7 @@ def check_config(cfg: ReinforceConfig) -> None:
     if not cfg.explore_white_v > 0:
         raise BadInput(f"explore_white_v must be > 0 (the policy's noise), got {cfg.explore_white_v}")
     # settings of the other agents that this loop does not implement: refused, never silently ignored
-    unused = {"gamma": (cfg.gamma, 1.0), "bc_teacher": (cfg.bc_teacher, ""), "select_plant": (cfg.select_plant, ""),
+    unused = {"gamma": (cfg.gamma, 1.0), "bc_teacher": (cfg.bc_teacher, ""),
               "effort_weight": (cfg.effort_weight, 0.0), "loop_linearise_at": (cfg.loop_linearise_at, "zero")}
     for name, (value, only) in unused.items():
         if value != only:

@@ -1464,10 +1464,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
         shipped.observe, shipped.observe_model = actor.observe, actor.observe_model
         warm = getattr(cfg, "critic_warmup_updates", 0)
         sel_upd = best.get("updates", 0) if state is not None else updates
-        prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else
-                          (f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps" if not
-                           getattr(cfg, "select_plant", "") else f"best min(fir sim1 worst PSD-peak, worst member "
-                           f"of {cfg.select_members} {cfg.select_plant} members 1000+) at {best['steps']} plant-steps")),
+        prov = provenance(agent, cfg, wall(), steps, selected=("final" if state is None else selection_text(cfg, best)),
                           updates_at_selection=int(sel_upd), actor_moved_by_rl=bool(sel_upd > warm),
                           selected_eval=best["eval"] if state is not None else (evals[-1][1] if evals else None),
                           time_to_threshold=time_to_threshold, time_to_tables=time_to_tables(evals, curve.rows),
@@ -1606,6 +1603,14 @@ def run_summary(agent: str, out, steps: int, updates: int, wall_s: float, scale:
             "shield": shield.summary() if shield is not None else None}
 
 
+def selection_text(cfg, best: dict) -> str:
+    """The provenance's ``selected`` line for the periodic evaluation kept in ``best``."""
+    if not getattr(cfg, "select_plant", ""):
+        return f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
+    return (f"best min({cfg.eval_plant} sim1 worst PSD-peak, worst member of {cfg.select_members} {cfg.select_plant} "
+            f"members 1000+) at {best['steps']} plant-steps")
+
+
 def selection_score(ev: dict) -> float:
     """Score of one periodic evaluation (higher is better; -inf: not eligible).
 
@@ -1652,21 +1657,27 @@ def periodic_eval(agent: str, actor: ActorMLP, cfg, steps: int, wall_s: float, e
     on `fir` its obs = 0 loop), appended to ``evals`` and the curve, one line to ``write``, a scalar to
     ``rr``. Returns (best, time_to_threshold), updated: the best stable actor that lowers every RMS, by
     its worst PSD-peak cell, and the first evaluation with worst peak >= 62.24 % and every RMS >= 49.1 %
-    (the paper's worst cells of Tables 2 and 1)."""
+    (the paper's worst cells of Tables 2 and 1). With ``cfg.select_plant`` the best is kept by the
+    robust score of ``selection_score`` (also ``select_members`` runs on that plant)."""
     ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
     if cfg.eval_plant == "fir":
         ev["loop"] = linear_loop_radius(actor)
+    if getattr(cfg, "select_plant", ""):
+        ev["select"] = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds, batch=int(cfg.select_members))
     evals.append((steps, ev))
     curve.add(plant_steps=steps, wall_s=round(wall_s, 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
               sim1_worst_rms_pct=ev["worst_rms_pct"])
-    score = ev["worst_psd_pct"] if ev["stable"] and min(ev["rms_red_pct"]) > 0 else -math.inf
-    if time_to_threshold is None and score >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
+    score = selection_score(ev)
+    nominal = ev["stable"] and min(ev["rms_red_pct"]) > 0
+    if time_to_threshold is None and nominal and ev["worst_psd_pct"] >= 62.24 and min(ev["rms_red_pct"]) >= 49.1:
         time_to_threshold = {"wall_s": round(wall_s, 1), "plant_steps": steps}
     if score > best["score"]:
         best = {"score": score, "state": {k: v.clone() for k, v in actor.state_dict().items()}, "eval": ev, "steps": steps}
     write(f"[{agent}] {steps / 1e6:.2f} M steps: sim1 RMS red {np.round(ev['rms_red_pct'], 1).tolist()} %, "
           f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %" + ("" if "loop" not in ev else
-          f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz"))
+          f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz") +
+          ("" if "select" not in ev else f"; {cfg.select_plant} worst member: PSD-peak "
+           f"{ev['select']['worst_member_psd_pct']:.1f} %, RMS {ev['select']['worst_member_rms_pct']:.1f} %"))
     if rr is not None:
         rr.log("eval/sim1_worst_psd_pct", steps, ev["worst_psd_pct"])
     return best, time_to_threshold
@@ -1684,8 +1695,8 @@ def write_run(out: str | Path, agent: str, cfg, modules: dict, extra: dict, acto
         shipped = make_actor(cfg)
     use_best = cfg.select != "final" and best["state"] is not None
     shipped.load_state_dict(best["state"] if use_best else actor.state_dict())
-    prov = provenance(agent, cfg, wall_s, steps, selected=(f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
-                      if use_best else "final"), time_to_threshold=time_to_threshold,
+    prov = provenance(agent, cfg, wall_s, steps, selected=(selection_text(cfg, best) if use_best else "final"),
+                      time_to_threshold=time_to_threshold,
                       time_to_tables=time_to_tables(extra.get("evals", []), curve.rows), **more)
     save_actor(actor_file_for(out), shipped, agent, prov)
     curve.write(Path(out).with_suffix(""))

@@ -139,12 +139,26 @@ def test_reinforce_reduces_every_sensors_rms_on_sim1_after_100_updates(tmp_path)
     (dict(horizon=450, window_steps=100), "must fit in an episode"),
     (dict(explore_white_v=0.0), "explore_white_v must be > 0"),
     (dict(gamma=0.99), "does not use gamma"),
-    (dict(select_plant="perturbed:medium"), "does not use select_plant"),
     (dict(bc_teacher="lqg"), "does not use bc_teacher"),
 ])
 def test_reinforce_refuses_settings_it_cannot_run(setting, message, tmp_path):
     with pytest.raises(BadInput, match=message):
         _train(tmp_path, **setting)
+
+
+def test_robust_selection_scores_the_selection_plant_at_every_periodic_evaluation(tmp_path):
+    """``select_plant``: each periodic evaluation also runs ``select_members`` members of that plant, and
+    the actor kept is the best by ``selection_score`` (min of nominal and worst member)."""
+    cfg = ReinforceConfig(total_steps=64 * 100 * 103, lr=1e-4, lr_end_fraction=0.0, threads=1,
+                          eval_every_steps=64 * 100 * 40, eval_seconds=1.0, checkpoint_every_s=1e9, seed=1,
+                          select_plant="perturbed:easy", select_members=2)
+    out = tmp_path / "r.ckpt"
+    res = train(cfg, out, progress=False)
+    sel = res["final_eval"]["select"]
+    assert np.isfinite(sel["worst_member_psd_pct"]) and np.isfinite(sel["worst_member_rms_pct"])
+    assert "2 perturbed:easy members" in res["selected"]     # an eligible evaluation was kept
+    assert C.selection_score(res["best_eval"]) >= C.selection_score(res["final_eval"]) > 0
+    assert load_actor(C.actor_file_for(out))[1]["provenance"]["selected"] == res["selected"]
 
 
 def test_train_command_refuses_an_unknown_gradient_with_exit_status_2(tmp_path):

@@ -280,6 +280,20 @@ def test_actor_and_actor_controller_refuse_an_observation_of_the_wrong_size():
     assert ctl.step(np.zeros((2, 4))).shape == (2, 4)
 
 
+@pytest.mark.parametrize("agent", ["ddpg", "ppo"])
+def test_robust_selection_reaches_the_periodic_evaluation_of_off_and_on_policy_agents(agent, tmp_path):
+    """``select_plant`` is scored at every periodic evaluation (PPO ignored it before session 20), and the
+    actor kept is the best by the robust score, named in its provenance."""
+    res, out, _ = _train(agent, tmp_path, select_plant="perturbed:easy", select_members=2)
+    sel = res["final_eval"]["select"]
+    assert sel["stable"] in (True, False) and np.isfinite(sel["worst_member_rms_pct"])
+    if res["selected"] != "final":
+        assert "2 perturbed:easy members" in res["selected"]
+        assert C.selection_score(res["best_eval"]) >= C.selection_score(res["final_eval"])
+    _, meta = load_actor(C.actor_file_for(out))
+    assert meta["provenance"]["selected"] == res["selected"]
+
+
 def test_robust_selection_scores_the_worst_of_nominal_and_the_selection_members():
     nominal = {"stable": True, "rms_red_pct": [40.0, 41.0, 42.0, 43.0], "worst_psd_pct": 60.0}
     assert C.selection_score(nominal) == 60.0
