@@ -134,6 +134,11 @@ class CommonConfig:
     cell of the worst member)."""
     select_members: int = 8
     """Robust selection: members of ``select_plant`` per periodic evaluation."""
+    select_loop_radius_max: float = 0.0
+    """Robust selection on one linear model (e.g. ``select_plant=fir-broadband``): 0 (default) off; else
+    a periodic evaluation is eligible only if the actor's obs = 0 loop on that model has spectral
+    radius <= this (``linear_loop_radius``). A loop just past the unit circle at a lightly damped mode
+    grows too slowly to show in a 4.5-s evaluation (policies README, session 20)."""
     actor_trainable: str = "all"
     """Which actor weights the RL optimizer moves: "all", or "last" (the output layer only: a small,
     linear change of the actor's gain, for fine-tuning a warm-started actor without detuning it)."""
@@ -312,7 +317,8 @@ _NONNEG = ("train_sensor_noise_v", "explore_white_v", "explore_sigma_init_v", "e
            "critic_coeff", "checkpoint_every_s", "actor_obs_scale", "lr", "lr_actor", "lr_critic", "lr_alpha",
            "lr_end", "bc_lr", "loop_restore_radius")
 _UNIT = {"gamma": (False, True), "tau": (False, True), "gae_lambda": (True, True),
-         "lr_end_fraction": (True, True), "loop_radius_max": (True, True)}   # (0 allowed, 1 allowed)
+         "lr_end_fraction": (True, True), "loop_radius_max": (True, True),
+         "select_loop_radius_max": (True, True)}   # (0 allowed, 1 allowed)
 _CHOICES = {"select": ("final", "sim1-worst-psd"), "loss_function": ("smooth_l1", "l2", "l1")}
 _PLANTS = ("plant", "eval_plant", "loop_model", "select_plant", "bc_plant")
 
@@ -363,6 +369,12 @@ def check_config(cfg) -> None:
         raise BadInput(f"hidden must be a non-empty list of layer widths >= 1, got {list(cfg.hidden)!r}")
     if cfg.exciter_groups and cfg.num_envs % cfg.exciter_groups:
         raise BadInput(f"exciter_groups must be 0 or a divisor of num_envs {cfg.num_envs}, got {cfg.exciter_groups}")
+    if getattr(cfg, "select_loop_radius_max", 0.0):
+        if not cfg.select_plant:
+            raise BadInput("select_loop_radius_max needs select_plant, the model to check the loop on")
+        from plants.registry import design_model_weights
+
+        design_model_weights(cfg.select_plant)   # one linear model: a family or the rig is refused here
     band = getattr(cfg, "explore_band_hz", None)
     if band is not None and not (len(band) == 2 and 0 <= band[0] < band[1] <= 500.0):
         raise BadInput(f"explore_band_hz must be [low, high] with 0 <= low < high <= 500 Hz, got {list(band)!r}")
@@ -1530,8 +1542,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                 if cfg.eval_plant == "fir" and actor.observe == "sensors":
                     ev["loop"] = linear_loop_radius(actor)
                 if getattr(cfg, "select_plant", ""):
-                    ev["select"] = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds,
-                                              batch=int(cfg.select_members))
+                    ev["select"] = select_eval(actor, cfg)
                 actor.train()
                 evals.append((steps, ev))
                 curve.add(plant_steps=steps, wall_s=round(wall(), 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
@@ -1549,7 +1560,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                               f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz, "
                               f"|J| {ev['loop']['gain_norm']:.3g}") + ("" if sel is None else
                               f"; {cfg.select_plant} worst member: PSD-peak {sel['worst_member_psd_pct']:.1f} %, "
-                              f"RMS {sel['worst_member_rms_pct']:.1f} %"), file=sys.stderr)
+                              f"RMS {sel['worst_member_rms_pct']:.1f} %" + select_loop_text(sel)), file=sys.stderr)
                 if rr is not None:
                     rr.log("eval/sim1_worst_psd_pct", steps, ev["worst_psd_pct"])
             if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
@@ -1603,12 +1614,37 @@ def run_summary(agent: str, out, steps: int, updates: int, wall_s: float, scale:
             "shield": shield.summary() if shield is not None else None}
 
 
+def select_eval(actor: ActorMLP, cfg) -> dict | None:
+    """The robust selection's runs of a periodic evaluation: ``quick_eval`` of ``select_members`` members
+    of ``cfg.select_plant`` (None without one), with ``select_loop_radius_max``, also the actor's obs = 0
+    loop on that model as "loop" and whether it is inside the bound as "loop_ok"."""
+    if not getattr(cfg, "select_plant", ""):
+        return None
+    sel = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds, batch=int(cfg.select_members))
+    if getattr(cfg, "select_loop_radius_max", 0.0):
+        from plants.registry import design_model_weights
+
+        sel["loop"] = linear_loop_radius(actor, weights=design_model_weights(cfg.select_plant))
+        sel["loop_ok"] = bool(sel["loop"]["radius"] <= cfg.select_loop_radius_max)
+    return sel
+
+
+def select_loop_text(sel: dict) -> str:
+    """The progress line's note of the loop on the selection model ("" when not checked)."""
+    if "loop" not in sel:
+        return ""
+    return (f", loop radius there {sel['loop']['radius']:.5f} at {sel['loop']['frequency_hz']:.1f} Hz"
+            + ("" if sel["loop_ok"] else " (not eligible)"))
+
+
 def selection_text(cfg, best: dict) -> str:
     """The provenance's ``selected`` line for the periodic evaluation kept in ``best``."""
     if not getattr(cfg, "select_plant", ""):
         return f"best sim1 worst PSD-peak reduction at {best['steps']} plant-steps"
+    loop = (f", its obs = 0 loop on {cfg.select_plant} inside {cfg.select_loop_radius_max}"
+            if getattr(cfg, "select_loop_radius_max", 0.0) else "")
     return (f"best min({cfg.eval_plant} sim1 worst PSD-peak, worst member of {cfg.select_members} {cfg.select_plant} "
-            f"members 1000+) at {best['steps']} plant-steps")
+            f"members 1000+){loop} at {best['steps']} plant-steps")
 
 
 def selection_score(ev: dict) -> float:
@@ -1617,13 +1653,14 @@ def selection_score(ev: dict) -> float:
     Nominal (``ev`` from ``quick_eval`` alone): the worst PSD-peak cell, eligible when stable and every
     RMS reduction is > 0. Robust (``ev["select"]`` holds a ``quick_eval`` of the selection members):
     min(that nominal score, the worst member's worst PSD-peak cell, the worst member's worst RMS cell),
-    eligible when both runs are stable."""
+    eligible when both runs are stable (and, where checked, the loop on the selection model is inside
+    its bound: ``sel["loop_ok"]``)."""
     if not ev["stable"] or min(ev["rms_red_pct"]) <= 0:
         return -math.inf
     score = ev["worst_psd_pct"]
     sel = ev.get("select")
     if sel is not None:
-        if not sel["stable"]:
+        if not sel["stable"] or not sel.get("loop_ok", True):
             return -math.inf
         score = min(score, sel["worst_member_psd_pct"], sel["worst_member_rms_pct"])
     return float(score)
@@ -1663,7 +1700,7 @@ def periodic_eval(agent: str, actor: ActorMLP, cfg, steps: int, wall_s: float, e
     if cfg.eval_plant == "fir":
         ev["loop"] = linear_loop_radius(actor)
     if getattr(cfg, "select_plant", ""):
-        ev["select"] = quick_eval(actor, cfg.select_plant, "sim1", cfg.eval_seconds, batch=int(cfg.select_members))
+        ev["select"] = select_eval(actor, cfg)
     evals.append((steps, ev))
     curve.add(plant_steps=steps, wall_s=round(wall_s, 2), sim1_worst_psd_pct=ev["worst_psd_pct"],
               sim1_worst_rms_pct=ev["worst_rms_pct"])
@@ -1677,7 +1714,8 @@ def periodic_eval(agent: str, actor: ActorMLP, cfg, steps: int, wall_s: float, e
           f"worst PSD-peak red {ev['worst_psd_pct']:.1f} %" + ("" if "loop" not in ev else
           f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz") +
           ("" if "select" not in ev else f"; {cfg.select_plant} worst member: PSD-peak "
-           f"{ev['select']['worst_member_psd_pct']:.1f} %, RMS {ev['select']['worst_member_rms_pct']:.1f} %"))
+           f"{ev['select']['worst_member_psd_pct']:.1f} %, RMS {ev['select']['worst_member_rms_pct']:.1f} %"
+           + select_loop_text(ev["select"])))
     if rr is not None:
         rr.log("eval/sim1_worst_psd_pct", steps, ev["worst_psd_pct"])
     return best, time_to_threshold

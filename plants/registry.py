@@ -1,6 +1,9 @@
 """Plant names (``--plant``) -> plant objects.
 
 - ``fir``: the FIR plant identified from the shipped rig records; ``fir:PATH`` a plant file.
+- ``fir-broadband``: a 600-tap FIR identified from the rig's open-loop broadband record
+  (``plants/data/rig_broadband.npz``, all five inputs 5-200 Hz): a second identified model, exact out
+  of the 50-60 Hz band where ``fir`` is not (``plants/data/fir_broadband.npz``).
 - ``ode``: the 3-DOF model; ``ode-corrected``: the same after the residual loop added what it lacked.
 - ``rig``: the rig emulator (results on it are emulated experiments).
 - ``perturbed:TIER:SEED``: one member of the perturbation family (all batch rows the same member);
@@ -15,8 +18,10 @@ import numpy as np
 from plants.base import Plant
 from plants.errors import BadInput
 
-ACCEPTED = "fir, fir:PATH, ode, ode-corrected, rig, perturbed:TIER:SEED, perturbed:TIER (TIER: easy, medium, hard)"
+ACCEPTED = "fir, fir:PATH, fir-broadband, ode, ode-corrected, rig, perturbed:TIER:SEED, perturbed:TIER (TIER: easy, medium, hard)"
 ODE_CORRECTED_FILE = Path(__file__).resolve().parent / "data" / "ode_corrected.npz"
+BROADBAND_FILE = Path(__file__).resolve().parent / "data" / "fir_broadband.npz"
+BROADBAND_TAPS = 600
 
 
 def parse_plant_name(name: str) -> tuple[str, dict]:
@@ -26,6 +31,8 @@ def parse_plant_name(name: str) -> tuple[str, dict]:
     name = str(name).strip()
     if name in ("fir", "ode", "ode-corrected", "rig"):
         return name, {}
+    if name == "fir-broadband":
+        return "fir", {"path": str(BROADBAND_FILE)}
     if name.startswith("fir:"):
         path = name[4:]
         if not path:

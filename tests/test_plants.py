@@ -92,6 +92,53 @@ def test_shipped_fir_plant_is_the_identification_of_the_shipped_records():
     np.testing.assert_allclose(load_plant_file(SHIPPED_PLANT)["weights"], identify_shipped().weights, atol=1e-9)
 
 
+def test_fir_broadband_is_the_600_tap_identification_of_the_broadband_record():
+    """The shipped ``fir-broadband`` is what its note's command makes (ridge, 600 taps, the 20-s
+    record with all five inputs driven by 5-200 Hz noise); its held-out NMSE is below 0.2 % on every
+    path (0.05-0.07 % measured; the 50-tap ``fir`` has up to 15 %)."""
+    from plants.fir import load_plant_file
+    from plants.identify import identify
+    from plants.measurements import load_measurement
+    from plants.registry import BROADBAND_FILE, BROADBAND_TAPS
+
+    shipped = load_plant_file(BROADBAND_FILE)
+    r = identify([load_measurement(BROADBAND_FILE.with_name("rig_broadband.npz"))], taps=BROADBAND_TAPS)
+    np.testing.assert_allclose(shipped["weights"], r.weights, atol=1e-9)
+    assert np.all(r.nmse < 0.002), r.nmse
+
+
+def _rig_linear_response(f_hz):
+    """(4, 5, F) frequency response of the rig emulator's linear part (isolators linear, no sensor
+    noise, no quantisation) from its 3,000-sample impulse responses."""
+    import dataclasses
+
+    from plants.rig import RigParameters, RigPlant
+
+    params = dataclasses.replace(RigParameters(), isolator_beta_per_m2=0.0, sensor_noise_v=0.0, quantise=False)
+    n = 3000
+    impulse = np.zeros((5, n, 5))
+    impulse[np.arange(5), 0, np.arange(5)] = 1.0
+    ir = np.transpose(RigPlant(5, params=params).simulate(impulse), (2, 0, 1))        # (4, 5, n)
+    z = np.exp(-2j * np.pi * np.outer(np.arange(n), f_hz) / 1000.0)
+    return ir @ z
+
+
+def test_the_broadband_model_is_the_rigs_linear_part_out_of_band_where_fir_is_not():
+    """Relative error ||G - G_rig|| / ||G_rig|| (all 20 paths) of each model against the rig emulator's
+    linear part: ``fir-broadband`` within 15 % over 10-200 Hz (8.5 % at the 38 Hz mode, 3.5 % above
+    45 Hz, measured); ``fir``, identified in 50-60 Hz only, is off by more than 100 % out of band."""
+    from plants.registry import make_plant
+
+    f = np.arange(10.0, 201.0)
+    g_rig = _rig_linear_response(f)
+    err = {name: np.linalg.norm(make_plant(name).frequency_response(f) - g_rig, axis=(0, 1))
+           / np.linalg.norm(g_rig, axis=(0, 1)) for name in ("fir", "fir-broadband")}
+    assert err["fir-broadband"].max() < 0.15, err["fir-broadband"].max()
+    assert err["fir-broadband"][f >= 45].max() < 0.05
+    out_of_band = (f < 45) | (f > 65)
+    assert err["fir"][out_of_band].max() > 1.0
+
+
 def test_lms_converges_towards_least_squares():
     from plants.identify import identify, shipped_records
 

@@ -161,6 +161,23 @@ def test_robust_selection_scores_the_selection_plant_at_every_periodic_evaluatio
     assert load_actor(C.actor_file_for(out))[1]["provenance"]["selected"] == res["selected"]
 
 
+def test_a_loop_outside_the_selection_bound_is_never_selected(tmp_path):
+    """``select_loop_radius_max``: with a bound no loop meets (0.5; the near-zero actor's loop on `fir`
+    is at ~0.99) no periodic evaluation is eligible and the final actor is written; with 1.0 the same
+    seeded run keeps one, and the bound's check is in its record."""
+    def run(bound, sub):
+        cfg = ReinforceConfig(total_steps=64 * 100 * 83, lr=1e-4, lr_end_fraction=0.0, threads=1,
+                              eval_every_steps=64 * 100 * 40, eval_seconds=1.0, checkpoint_every_s=1e9, seed=1,
+                              select_plant="fir", select_members=1, select_loop_radius_max=bound)
+        (tmp_path / sub).mkdir()
+        return train(cfg, tmp_path / sub / "r.ckpt", progress=False)
+
+    strict, loose = run(0.5, "a"), run(1.0, "b")
+    assert strict["selected"] == "final" and strict["final_eval"]["select"]["loop_ok"] is False
+    assert "loop on fir inside 1.0" in loose["selected"] and loose["best_eval"]["select"]["loop_ok"] is True
+    assert 0.5 < loose["best_eval"]["select"]["loop"]["radius"] <= 1.0
+
+
 def test_train_command_refuses_an_unknown_gradient_with_exit_status_2(tmp_path):
     p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "reinforce", "--set", "gradient=exact",
                         "--out", str(tmp_path / "x.ckpt")], cwd=ROOT, capture_output=True, text=True)

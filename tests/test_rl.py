@@ -337,6 +337,16 @@ def test_teacher_options_reach_the_cloned_teacher():
     assert clone_gain({"effort_weight": 10.0}) < 0.5 * clone_gain({})
 
 
+def test_the_broadband_model_sees_the_24hz_instability_that_fir_hides():
+    """The shipped ``ddpg`` (the LQG clone) amplifies the rig emulator by 316-526 % (policies README).
+    Its small-signal loop is stable on ``fir`` and unstable on ``fir-broadband``, at 24 Hz."""
+    actor, _ = load_actor(POLICY_DIR / "ddpg.pt")
+    on_fir = C.linear_loop_radius(actor, plant="fir")
+    on_bb = C.linear_loop_radius(actor, plant="fir-broadband")
+    assert on_fir["radius"] < 1.0 < on_bb["radius"]
+    assert 20.0 < on_bb["frequency_hz"] < 28.0
+
+
 @pytest.mark.parametrize("name", ["ddpg-dr", "td3-dr"])
 def test_robust_policies_were_trained_with_domain_randomisation_from_the_robust_teacher(name):
     _, meta = load_actor(POLICY_DIR / f"{name}.pt")
@@ -528,6 +538,9 @@ def _config(agent, **kw):
     (dict(select="best"), "select must be one of 'final', 'sim1-worst-psd'"),
     (dict(eval_plant="nosuch"), "unknown plant 'nosuch'"),
     (dict(actor_bias=1), "actor_bias must be true or false, got 1"),
+    (dict(select_loop_radius_max=0.999), "select_loop_radius_max needs select_plant"),
+    (dict(select_loop_radius_max=0.999, select_plant="perturbed:easy"), "is a family of plants, not one model"),
+    (dict(select_loop_radius_max=0.999, select_plant="rig"), "is not a linear model"),
 ])
 def test_every_agent_refuses_a_setting_of_the_wrong_type_or_range_naming_it(agent, setting, message):
     mod, cfg = _config(agent, **setting)

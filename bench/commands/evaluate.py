@@ -27,7 +27,7 @@ def parse_options(items) -> dict:
 
 @click.command(name="evaluate")
 @click.argument("controller")
-@click.option("--plant", default="fir", show_default=True, help="fir, fir:PATH, ode, ode-corrected, rig, perturbed:TIER[:SEED].")
+@click.option("--plant", default="fir", show_default=True, help="fir, fir:PATH, fir-broadband, ode, ode-corrected, rig, perturbed:TIER[:SEED].")
 @click.option("--scenario", default="sim1", show_default=True, help="sim1, exp2, exp3, noise, tones:..., band:LO-HI, chirp:LO-HI.")
 @click.option("--seconds", default=30.0, show_default=True, type=float, help="Scored duration (s), after the warm-up.")
 @click.option("--warmup", default=5.0, show_default=True, type=float, help="Discarded start (s).")
