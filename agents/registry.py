@@ -30,7 +30,7 @@ BUILTIN: dict[str, str] = {
     "lqg": "agents.lqr:LQG",
     "bound": "agents.bound:Bound",
 }
-POLICIES = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce")
+POLICIES = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce", "reinforce-bb")
 
 _EXTRA: dict[str, Callable[[DesignContext], Controller]] = {}
 

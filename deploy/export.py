@@ -22,7 +22,7 @@ from deploy import cgen, mlp_c
 from deploy.vectors import record_closed_loop
 from plants.errors import BadInput
 
-SHIPPED_POLICIES = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce")
+SHIPPED_POLICIES = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce", "reinforce-bb")
 # Linear controllers (deploy.linear_c): designed on the ``fir`` model; the adaptive ones adapt on fir/sim1
 # for LINEAR_ADAPT_S seconds, then freeze; the test vectors are the frozen Python controller on fir/sim1.
 LINEAR_CONTROLLERS = ("fxlms", "fxlms-fb", "lqg")

@@ -212,7 +212,7 @@ def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
 
 # The policies this revision ships (agents/policies/README.md). A listed file that is missing fails;
 # a .pt file in the folder that is not listed fails too, so the list and the folder cannot drift apart.
-SHIPPED = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce")
+SHIPPED = ("ddpg", "td3", "sac", "ppo", "ddpg-dr", "td3-dr", "reinforce", "reinforce-bb")
 POLICY_DIR = ROOT / "agents" / "policies"
 
 
@@ -345,6 +345,23 @@ def test_the_broadband_model_sees_the_24hz_instability_that_fir_hides():
     on_bb = C.linear_loop_radius(actor, plant="fir-broadband")
     assert on_fir["radius"] < 1.0 < on_bb["radius"]
     assert 20.0 < on_bb["frequency_hz"] < 28.0
+
+
+def test_the_shipped_reinforce_bb_was_selected_inside_the_loop_bound_on_the_broadband_model():
+    """``reinforce-bb`` (REINFORCE at 0.03 V, robust selection on ``fir-broadband``): its obs = 0 loop is
+    inside 0.9998 on both models, where the suite's three 0.03 V actors reach 1.0001-1.0041 at 39 Hz on
+    ``fir-broadband``; and it meets the paper's worst cells on ``fir``/``sim1`` (10 s)."""
+    from bench.evaluate import evaluate
+
+    actor, meta = load_actor(POLICY_DIR / "reinforce-bb.pt")
+    cfg = meta["provenance"]["config"]
+    assert meta["provenance"]["agent"] == "reinforce" and cfg["select_plant"] == "fir-broadband"
+    assert cfg["explore_white_v"] == 0.03 and cfg["select_loop_radius_max"] == 0.9998
+    for model in ("fir", "fir-broadband"):
+        assert C.linear_loop_radius(actor, plant=model)["radius"] <= 0.9998, model
+    res = evaluate("reinforce-bb", plant="fir", scenario="sim1", seconds=10.0, warmup=2.0).results[0]
+    assert min(res["rms"]["reduction_pct"]) > 57.65            # Table 1's largest cell (quoted)
+    assert min(p["reduction_pct"] for p in res["psd_peaks"]) > 62.24   # Table 2's worst cell (quoted)
 
 
 @pytest.mark.parametrize("name", ["ddpg-dr", "td3-dr"])

@@ -26,7 +26,7 @@ DEFAULT_RESULTS = Path("leaderboard") / "results.json"
                    "f16 (refused if not exact).")
 @click.option("--json", "as_json", is_flag=True, help="Print the manifest as one JSON document.")
 def command(controller, out_dir, top, results_path, prefix, steps, seed, weights, as_json):
-    """Export CONTROLLER (ddpg, td3, sac, ppo, ddpg-dr, td3-dr, an actor file, or the linear fxlms,
+    """Export CONTROLLER (ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb, an actor file, or the linear fxlms,
     fxlms-fb, lqg: designed on fir, adapted 10 s on fir/sim1 and frozen) as a 1 kHz C99 kernel;
     then `make -C DIR test bench` checks it against PyTorch and times it."""
     import torch

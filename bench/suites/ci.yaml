@@ -1,5 +1,6 @@
 # The CI suite: every shipped controller (classical and the shipped policies, no training) on the
-# identified plant, the rig emulator, one member of each perturbation tier and the ODE model.
+# identified plant, the rig emulator, one member of each perturbation tier, the ODE model and the
+# second identified model `fir-broadband` (from the rig's open-loop broadband record).
 # `.ci/run` regenerates this leaderboard (`avcbench bench ci --check`) and fails when a number moves
 # beyond the tolerance of bench/check.py or a controller falls below its floor.
 #
@@ -7,8 +8,9 @@
 # segments of 4096 samples), about 200 cells, under 10 minutes on 2 cores; a warm-cache re-run
 # takes seconds.
 description: >-
-  Every controller is designed (or was trained) on the identified `fir` plant; on `rig`, `ode` and the
-  perturbed members it runs on a plant that is not its model (a mismatch, as on hardware).
+  Every controller is designed (or was trained) on the identified `fir` plant; on `rig`, `ode`, the
+  perturbed members and `fir-broadband` (a 600-tap FIR identified from the rig's open-loop broadband
+  record) it runs on a plant that is not its model (a mismatch, as on hardware).
   Scored on 10 s after a 2 s warm-up (the paper: 30 s), one exciter seed.
 
 # Flip to true once every controller below exists: then a missing one fails the suite before it runs.
@@ -18,24 +20,29 @@ evaluation: {seconds: 10, warmup: 2, model: fir}
 
 grids:
   # the identified plant and the rig emulator (emulated experiments), the paper's four scenarios
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]
     plants: [fir]
     scenarios: [sim1, exp2, exp3, noise]
     seeds: [0]
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]   # lqr: simulation only
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]   # lqr: simulation only
     plants: [rig]
     scenarios: [sim1, exp2, exp3, noise]
     seeds: [0]
   # plant mismatch: one member of each tier, and the 3-DOF model
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]
     plants:
       - {perturbed: easy, members: [0]}
       - {perturbed: medium, members: [0]}
       - {perturbed: hard, members: [0]}
     scenarios: [sim1, noise]
     seeds: [0]
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce]
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]
     plants: [ode]
+    scenarios: [sim1]
+    seeds: [0]
+  # the second identified model (open-loop broadband record): its verdict on each loop, beside the rig's
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]
+    plants: [fir-broadband]
     scenarios: [sim1]
     seeds: [0]
 
@@ -73,3 +80,9 @@ floors:
   - {controller: reinforce, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 77}
   - {controller: reinforce, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 58}
   - {controller: reinforce, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 70}
+  # pure RL at 0.03 V, selected on fir-broadband (session 20; 10 s records, emulated on rig): fir/sim1 worst peak
+  # 88.2 %, mean RMS 80.0 %; rig/sim1 worst peak 84.9 %, mean RMS 75.4 %
+  - {controller: reinforce-bb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
+  - {controller: reinforce-bb, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 70}
+  - {controller: reinforce-bb, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 75}
+  - {controller: reinforce-bb, plant: rig, scenario: sim1, metric: mean_rms_pct, min: 65}

@@ -17,12 +17,12 @@ define:
   ppo-retrained: {train: {agent: ppo, plant: fir, steps: 1000000, seeds: [0, 1, 2]}}
 
 grids:
-  - controllers: &all [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce,
+  - controllers: &all [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb,
                        ddpg-retrained, td3-retrained, sac-retrained, ppo-retrained]
     plants: [fir, ode]
     scenarios: [sim1, exp2, exp3, noise]
     seeds: [0, 1, 2]
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce,   # lqr: simulation only
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb,   # lqr: simulation only
                   ddpg-retrained, td3-retrained, sac-retrained, ppo-retrained]
     plants: [rig]
     scenarios: [sim1, exp2, exp3, noise]

@@ -8,15 +8,19 @@ measurement one makes before any controller runs. From it:
 
 - ``G_bb(f)`` (4, 4): the actuator-to-sensor frequency response by the multi-input H1 estimator,
   ``S_yu S_uu^-1`` from ``scipy.signal.csd`` (Welch, ``NPERSEG`` samples), on 5-200 Hz;
-- ``fir_bb``: a ridge FIR of ``TAPS_BB`` taps identified from the record by ``plants.identify``.
+- the plant ``fir-broadband``: the 600-tap ridge FIR identified from the same record.
 
 Per actor, K(f) is its obs = 0 Jacobian (4, 200) as a 50-lag filter on the sensors, and S = (I - G K)^-1
 the model's sensitivity. Printed:
 
-- the loop's pole radius on `fir` (the training model) and on ``fir_bb`` (``linear_loop_radius``);
+- the loop's pole radius on `fir` (the training model) and on ``fir-broadband`` (``linear_loop_radius``);
 - the small-gain margin: max over 5-200 Hz of the largest singular value of E K S, with the
   model's error E = G_bb - G_fir. Below 1 the loop is stable for every plant within |E(f)| of the
   model (sufficient, not necessary); and its largest eigenvalue modulus at that frequency.
+
+Session 20 measured the margin at 20-300 for every actor: the error of `fir` out of the band (2-3.5 V/V
+at 30-80 Hz, where the rig's gain is 0.2-0.5 V/V) is larger than the plant, so no bound from it can
+certify a loop. The radius on ``fir-broadband`` is the informative column.
 
     .venv/bin/python experiments/rl20/broadband_margin.py ACTOR [ACTOR ...]
 """
@@ -29,14 +33,12 @@ from scipy import signal
 
 from agents.mlp import load_actor
 from agents.rl_common import OBS_DIM, linear_loop_radius
-from plants.identify import identify
 from plants.measurements import load_measurement
 from plants.registry import design_model_weights
 
 FS = 1000.0
 NPERSEG = 1000          # 1 Hz bins, 39 Welch averages (50 % overlap) over the 20-s record
 BAND_HZ = (5.0, 200.0)  # where the record excites the rig
-TAPS_BB = 150
 RECORD = Path(__file__).resolve().parents[2] / "plants" / "data" / "rig_broadband.npz"
 
 
@@ -68,21 +70,20 @@ def main(actors: list) -> None:
     f, g_bb = f[band], g_all[band][:, :, 1:]
     w_fir = design_model_weights("fir")
     g_fir = fir_response(w_fir, f)[:, :, 1:]
-    ident = identify([rec], taps=TAPS_BB, method="ridge")
-    w_bb = ident.weights
+    w_bb = design_model_weights("fir-broadband")
     g_fbb = fir_response(w_bb, f)[:, :, 1:]
     err = g_bb - g_fir
     sv_e = np.linalg.svd(err, compute_uv=False)[:, 0]
     sv_g = np.linalg.svd(g_bb, compute_uv=False)[:, 0]
-    print(f"fir_bb ({TAPS_BB} taps, ridge): held-out NMSE {np.nanmin(ident.nmse):.3f}-{np.nanmax(ident.nmse):.3f}; "
-          f"|G_bb - fir_bb| max {np.linalg.svd(g_bb - g_fbb, compute_uv=False)[:, 0].max():.3f}")
+    print(f"fir-broadband against the H1 estimate: max |G_bb - G_fir-broadband| "
+          f"{np.linalg.svd(g_bb - g_fbb, compute_uv=False)[:, 0].max():.3f}")
     for lo, hi in ((5, 40), (40, 50), (50, 60), (60, 80), (80, 100), (100, 200)):
         s = (f >= lo) & (f < hi)
         i = np.argmax(np.where(s, sv_e, 0))
         print(f"  model error |G_bb - G_fir| {lo}-{hi} Hz: max {sv_e[i]:.3f} at {f[i]:.0f} Hz (|G_bb| there {sv_g[i]:.3f})")
     zk = np.exp(-2j * np.pi * np.outer(f, np.arange(1, 51)) / FS)
     eye = np.eye(4)
-    print("actor\tradius fir (Hz)\tradius fir_bb (Hz)\tmax sv(E K S) (Hz)\trho(E K S) there")
+    print("actor\tradius fir (Hz)\tradius fir-broadband (Hz)\tmax sv(E K S) (Hz)\trho(E K S) there")
     for name in actors:
         actor, _ = load_actor(name)
         actor.eval()
