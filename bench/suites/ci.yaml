@@ -41,7 +41,8 @@ grids:
     scenarios: [sim1]
     seeds: [0]
   # the second identified model (open-loop broadband record): its verdict on each loop, beside the rig's
-  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqr, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]
+  # (lqr: full state of the plant it runs on, 600 taps here: 3 minutes of design, and no rig counterpart)
+  - controllers: [none, fxlms, fxlms-fb, fxlms-id, lqg, bound, ddpg, td3, sac, ppo, ddpg-dr, td3-dr, reinforce, reinforce-bb]
     plants: [fir-broadband]
     scenarios: [sim1]
     seeds: [0]
