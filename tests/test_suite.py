@@ -40,12 +40,12 @@ def refused(path, line: int, *words):
     return msg
 
 
-def test_ci_suite_covers_every_contract_controller_on_fir_rig_and_the_perturbed_tiers():
+def test_ci_suite_covers_every_contract_controller_on_fir_rig_the_perturbed_tiers_and_fir_broadband():
     s = load_suite("ci")
     labels = [c.label for c in s.controllers]
     assert [c for c in labels if c in CONTRACT_CONTROLLERS] == CONTRACT_CONTROLLERS   # the contract's, in order
-    assert set(labels) - set(CONTRACT_CONTROLLERS) == {"fxlms-id", "reinforce"}       # and our extensions
-    assert {"fir", "rig", "ode"} <= set(s.plants)
+    assert set(labels) - set(CONTRACT_CONTROLLERS) == {"fxlms-id", "reinforce", "reinforce-bb"}   # our extensions
+    assert {"fir", "rig", "ode", "fir-broadband"} <= set(s.plants)
     assert {p.split(":")[1] for p in s.plants if p.startswith("perturbed:")} == {"easy", "medium", "hard"}
     assert set(s.scenarios) == {"sim1", "exp2", "exp3", "noise"}
     assert not any(c.label == "lqr" and c.plant == "rig" for c in s.cells)   # lqr is simulation-only
