@@ -739,6 +739,11 @@ def discounted_path_alignment(weights: np.ndarray, gamma: float, freqs_hz, fs_hz
     return np.array(out)
 
 
+LONG_MODEL_TAPS = 100
+"""Above this many taps the loop's radius comes from pole counts (``loop_radius_by_count``), not from
+the loop matrix's eigenvalues (0.09 s for ``fir``'s 50 taps, 8-12 s for ``fir-broadband``'s 600)."""
+
+
 def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0, weights=None,
                        obs=None) -> dict:
     """Stability of the closed loop of the actor linearised at obs = 0 with an FIR plant's secondary
@@ -748,11 +753,25 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
     "frequency_hz" of the dominant pole, "gain_norm" (Frobenius norm of J)}. ``weights``: the
     plant's taps (4, 5, L), if already at hand (else those of ``plant``). ``obs`` (N, 200) V: use the
     mean of the Jacobians at these observations instead of the one at 0 (the loop around an operating
-    point)."""
+    point). Above ``LONG_MODEL_TAPS`` taps, by pole counts (``loop_radius_by_count``: the radius to
+    1e-6, the frequency to the count's grid)."""
     if weights is None:
         from plants.registry import design_model_weights
 
         weights = design_model_weights(plant)
+    jac = actor_jacobian(actor, obs)
+    weights = np.asarray(weights)
+    if weights.shape[-1] > LONG_MODEL_TAPS:
+        return {**loop_radius_by_count(jac, weights, fs_hz=fs_hz), "gain_norm": float(np.linalg.norm(jac))}
+    ev = np.linalg.eigvals(linear_loop_matrix(jac, weights))
+    i = int(np.argmax(np.abs(ev)))
+    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
+            "gain_norm": float(np.linalg.norm(jac))}
+
+
+def actor_jacobian(actor: ActorMLP, obs=None) -> np.ndarray:
+    """The actor's Jacobian d action / d obs (4, 200) V/V at obs = 0, or the mean of its Jacobians at
+    the observations ``obs`` (N, 200) V."""
     was = actor.training
     actor.eval()
     if obs is None:
@@ -761,12 +780,30 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
         x = torch.as_tensor(obs, dtype=torch.float32).reshape(-1, OBS_DIM)
         # d/dx_i of the batch mean is J(x_i) / N: summed over i, the mean Jacobian
         jac = torch.autograd.functional.jacobian(lambda o: actor(o).mean(0), x).sum(1)
-    jac = jac.detach().numpy().astype(np.float64)
     actor.train(was)
+    return jac.detach().numpy().astype(np.float64)
+
+
+def loop_radius_by_count(jac: np.ndarray, weights: np.ndarray, tol: float = 1e-6, fs_hz: float = 1000.0) -> dict:
+    """The loop's dominant pole (``linear_loop_matrix``'s) by bisection on ``LoopPoleCount`` over
+    [0.9, 1.5], for long FIR models, where the eigenvalues cost seconds: {"radius" (to ``tol``),
+    "frequency_hz" (to the count's grid, 1000 / 32,768 Hz for 600 taps)}. Outside that range (the
+    contour's R^k scaling would overflow below it), or where a count is not resolved, it falls back to
+    the eigenvalues."""
+    lo, hi = 0.9, 1.5
+    if LoopPoleCount(weights, lo).count(jac) and LoopPoleCount(weights, hi).count(jac) == 0:
+        while hi - lo > tol:
+            mid = 0.5 * (lo + hi)
+            n = LoopPoleCount(weights, mid).count(jac)
+            if n is None:
+                break
+            lo, hi = (mid, hi) if n > 0 else (lo, mid)
+        else:
+            return {"radius": 0.5 * (lo + hi),
+                    "frequency_hz": LoopPoleCount(weights, lo).steepest_frequency_hz(jac, fs_hz)}
     ev = np.linalg.eigvals(linear_loop_matrix(jac, weights))
     i = int(np.argmax(np.abs(ev)))
-    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
-            "gain_norm": float(np.linalg.norm(jac))}
+    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi))}
 
 
 def linear_loop_matrix(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -786,6 +823,105 @@ def linear_loop_matrix(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
         m[ny:ny + 4, :ny] = jac
         m[ny + 4:, ny:ny + nu - 4] = np.eye(nu - 4)
     return m
+
+
+class LoopPoleCount:
+    """How many poles the loop of ``linear_loop_matrix`` has outside a radius, by the argument principle
+    instead of the loop matrix's eigenvalues (which cost ~O((200 + 4 L)^3): 10-12 s for the 600-tap
+    ``fir-broadband``).
+
+    The loop u = K y, y = G u + d (G(w) = sum_k G_k w^k the secondary paths, K(w) = sum_i J_i w^i the
+    actor's Jacobian on y(n-i), i = 1..50, w = z^-1) has characteristic polynomial p(w) =
+    det(I - G(w) K(w)) in w, with p(0) = 1 and no poles: a loop pole z with |z| > ``radius`` is a zero
+    of p inside |w| < 1 / ``radius``, and their number is p's winding number around that circle
+    (the generalised Nyquist criterion on a shrunk unit circle). p is sampled by FFT on a uniform grid
+    of ``n_grid`` angles (default: 8x its degree, at least 4,096); a step whose phase change exceeds
+    pi/4 (a zero near the circle) is subdivided, by direct evaluation, until none does. ``weights``
+    (4, 5, L) V/V, input 0 = exciter."""
+
+    MAX_STEP_RAD = np.pi / 4
+    SPLIT = 16
+    MAX_DEPTH = 8
+
+    def __init__(self, weights: np.ndarray, radius: float, n_grid: int | None = None):
+        if not 0 < radius <= 1.5:
+            raise BadInput(f"LoopPoleCount: radius must be in (0, 1.5], got {radius}")
+        g = np.asarray(weights, dtype=np.float64)[:, 1:, :]                     # (4 sens, 4 act, L)
+        self.big_r = 1.0 / float(radius)                                      # |w| on the contour
+        self.g_taps = g * self.big_r ** np.arange(g.shape[-1])
+        self.k_pow = self.big_r ** np.arange(1, HISTORY + 1)                  # K_i at w^i, i = 1..50
+        degree = N_ACT * (g.shape[-1] - 1 + HISTORY)
+        self.n_grid = int(n_grid or max(4096, 1 << int(np.ceil(np.log2(8 * degree)))))
+        if self.n_grid < max(g.shape[-1], HISTORY + 1):
+            raise BadInput(f"LoopPoleCount: n_grid {self.n_grid} below the {g.shape[-1]} taps")
+        # G on the grid: sum_k c_k e^{+j phi_m k} = N * ifft(c)
+        self.g_grid = np.moveaxis(np.fft.ifft(self.g_taps, n=self.n_grid, axis=-1) * self.n_grid, -1, 0)
+        self.refined = 0
+
+    def _k_taps(self, jac: np.ndarray) -> np.ndarray:
+        """(4 act, 4 sens, 50): K_i = J[:, 4(i-1):4i] scaled by R^i."""
+        jac = np.asarray(jac, dtype=np.float64)
+        return jac.reshape(N_ACT, HISTORY, -1).transpose(0, 2, 1) * self.k_pow
+
+    def _p_grid(self, k_taps: np.ndarray) -> np.ndarray:
+        """p on the uniform grid phi_m = 2 pi m / n_grid, (n_grid,) complex."""
+        k_grid = np.moveaxis(np.fft.ifft(k_taps, n=self.n_grid, axis=-1) * self.n_grid, -1, 0)
+        # ifft puts tap index 0 at w^0; K's taps start at w^1: multiply by w = e^{j phi} (R is in the taps)
+        k_grid = k_grid * np.exp(2j * np.pi * np.arange(self.n_grid) / self.n_grid)[:, None, None]
+        return np.linalg.det(np.eye(4) - self.g_grid @ k_grid)
+
+    def steepest_frequency_hz(self, jac: np.ndarray, fs_hz: float = 1000.0) -> float:
+        """Where on the grid p's phase turns fastest, as a frequency in [0, fs/2] Hz: with the radius
+        just inside a pole, that pole's frequency (to the grid's fs / n_grid)."""
+        p = self._p_grid(self._k_taps(jac))
+        i = int(np.argmax(np.abs(np.angle(np.roll(p, -1) / p))))
+        phi = 2 * np.pi * (i + 0.5) / self.n_grid
+        return float(min(phi, 2 * np.pi - phi) * fs_hz / (2 * np.pi))
+
+    def _p_at(self, phi: np.ndarray, k_taps: np.ndarray) -> np.ndarray:
+        """p(R e^{j phi}) by direct evaluation, (len(phi),) complex."""
+        eg = np.exp(1j * np.outer(phi, np.arange(self.g_taps.shape[-1])))
+        ek = np.exp(1j * np.outer(phi, np.arange(1, HISTORY + 1)))
+        gm = np.einsum("oak,pk->poa", self.g_taps, eg)
+        km = np.einsum("ask,pk->pas", k_taps, ek)
+        return np.linalg.det(np.eye(4) - gm @ km)
+
+    def _phase_change(self, phi_a, p_a, phi_b, p_b, k_taps, depth) -> float:
+        """Phase change of p from phi_a to phi_b, subdividing while a step exceeds MAX_STEP_RAD."""
+        self.refined += 1
+        if depth > self.MAX_DEPTH:
+            return math.nan
+        phi = np.linspace(phi_a, phi_b, self.SPLIT + 1)
+        p = np.concatenate([[p_a], self._p_at(phi[1:-1], k_taps), [p_b]])
+        if not np.all(np.isfinite(p)) or np.any(p == 0):
+            return math.nan
+        d = np.angle(p[1:] / p[:-1])
+        total = 0.0
+        for i in range(self.SPLIT):
+            if abs(d[i]) > self.MAX_STEP_RAD:
+                total += self._phase_change(phi[i], p[i], phi[i + 1], p[i + 1], k_taps, depth + 1)
+            else:
+                total += d[i]
+        return total
+
+    def count(self, jac: np.ndarray) -> int | None:
+        """The number of loop poles with |z| > radius for the actor Jacobian ``jac`` (4, 200) V/V;
+        None if the winding number is not resolved (a zero on the circle to ~1e-10 rad): then use
+        ``linear_loop_matrix``'s eigenvalues."""
+        k_taps = self._k_taps(jac)
+        p = self._p_grid(k_taps)
+        if not np.all(np.isfinite(p)) or np.any(p == 0):
+            return None
+        p = np.append(p, p[0])
+        d = np.angle(p[1:] / p[:-1])
+        phi = 2 * np.pi * np.arange(self.n_grid + 1) / self.n_grid
+        wide = np.flatnonzero(np.abs(d) > self.MAX_STEP_RAD)
+        for i in wide:
+            d[i] = self._phase_change(phi[i], p[i], phi[i + 1], p[i + 1], k_taps, 1)
+        turns = float(np.sum(d)) / (2 * np.pi)
+        if not math.isfinite(turns) or abs(turns - round(turns)) > 0.05:
+            return None
+        return int(round(turns))
 
 
 class LoopRestore:
@@ -914,17 +1050,31 @@ class StabilityShield:
         # what became of each step across the bound: the tangent projection alone brought it inside,
         # a fraction of it was kept, none of it, or the actor went back (with its lr halved)
         self.outcomes = {"tangent": 0, "part": 0, "none": 0, "rollback": 0}
-        self.last_radius = float("nan")
+        self.counter = LoopPoleCount(self.weights, cfg.loop_radius_max)
+        self.last_radius = None   # the radius at the last failed check (an accepted one only counts poles)
         self.tangent = None     # "tangent": the LoopRestore whose penalty gradient gives the outward direction
 
-    def _radius(self) -> float:
+    def _jacobians(self) -> list:
         where = getattr(self.cfg, "loop_linearise_at", "zero")
-        r = lambda at: linear_loop_radius(self.actor, self.cfg.plant, weights=self.weights, obs=at)["radius"]  # noqa: E731
-        if where == "zero":
-            return r(None)
-        if where == "visited":
-            return r(self.obs)
-        return max(r(None), r(self.obs))    # "zero+visited": the worse of the two loops
+        at = {"zero": [None], "visited": [self.obs], "zero+visited": [None, self.obs]}[where]
+        return [actor_jacobian(self.actor, x) for x in at]
+
+    def _radius(self) -> float:
+        """The loop's radius; "zero+visited": the worse of the two loops. By the eigenvalues for a
+        short model, by bisection on pole counts (``loop_radius_by_count``) for a long one."""
+        small = self.weights.shape[-1] <= LONG_MODEL_TAPS
+        return max(float(np.max(np.abs(np.linalg.eigvals(linear_loop_matrix(j, self.weights))))) if small
+                   else loop_radius_by_count(j, self.weights)["radius"] for j in self._jacobians())
+
+    def _inside(self) -> bool:
+        """No loop pole beyond the bound, by ``LoopPoleCount`` (the eigenvalues where it is unresolved)."""
+        for jac in self._jacobians():
+            n = self.counter.count(jac)
+            if n is None:
+                n = int(np.sum(np.abs(np.linalg.eigvals(linear_loop_matrix(jac, self.weights))) > self.cfg.loop_radius_max))
+            if n:
+                return False
+        return True
 
     def check(self, updates: int) -> None:
         """Enforce the bound if ``updates`` is a check point (every ``loop_check_every``, after the warm-up)."""
@@ -936,10 +1086,11 @@ class StabilityShield:
     def enforce(self, updates: int) -> None:
         """Check the loop now; accept the weights, or undo the step since the last accepted ones."""
         cfg = self.cfg
-        self.last_radius = r = self._radius()
-        if r <= cfg.loop_radius_max:
+        if self._inside():
+            self.last_radius = None
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
             return
+        self.last_radius = r = self._radius()
         self.rollbacks += 1
         if cfg.loop_shield.startswith("tangent"):
             # drop the step's component along the gradient of the near-boundary poles' excess (the part
@@ -964,7 +1115,7 @@ class StabilityShield:
                             step[k] = step[k] - (dot / norm2) * g[k]
             with torch.no_grad():
                 self.actor.load_state_dict({k: self.safe[k] + step[k] for k in step})
-            if self._radius() <= cfg.loop_radius_max:
+            if self._inside():
                 self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
                 self.outcomes["tangent"] += 1
                 return
@@ -976,7 +1127,7 @@ class StabilityShield:
             for j in range(1, 5):
                 with torch.no_grad():
                     self.actor.load_state_dict({k: self.safe[k] + step[k] * 0.5 ** j for k in step})
-                if self._radius() <= cfg.loop_radius_max:
+                if self._inside():
                     frac = 0.5 ** j
                     break
             with torch.no_grad():

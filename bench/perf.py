@@ -22,7 +22,9 @@ building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.ev
 "sim1")`` in process: 35 s at 1 kHz, both runs) and ``evaluate_cli_wall_s`` (the whole command
 ``avcbench evaluate none --plant fir --scenario sim1 --json`` in a new process, imports included), and
 ``controller_timing`` (each classical controller, 30 s of 1 kHz for B = 64 ``fir`` plants under ``sim1``:
-the closed-loop run alone and the whole evaluation; see ``controller_timing``).
+the closed-loop run alone and the whole evaluation; see ``controller_timing``), and ``loop_check``
+(one stability check of a shipped policy's loop on ``fir`` and ``fir-broadband``: the loop matrix's
+eigenvalues against the shield's pole count; see ``loop_check_timing``).
 """
 from __future__ import annotations
 
@@ -319,6 +321,41 @@ def controller_timing(names=CONTROLLER_TIMING, batch: int = 64, seconds: float =
                                                                   f"median of {repeats}"}
 
 
+LOOP_CHECK_MODELS = ("fir", "fir-broadband")
+
+
+def loop_check_timing(models=LOOP_CHECK_MODELS, policy: str = "reinforce-bb", radius: float = 0.9998,
+                      repeats: int = 3) -> dict:
+    """Seconds for one stability check of the shipped ``policy``'s obs = 0 loop on each FIR model
+    (what the shield does every ``loop_check_every`` updates), two ways, medians of ``repeats``:
+    ``eigenvalues_s`` (``linear_loop_matrix``'s eigenvalues, then |p| > radius) and ``pole_count_s``
+    (``LoopPoleCount``, the argument principle; the shield's way). ``agree``: both gave the same number
+    of poles outside ``radius`` in every repeat."""
+    from agents import rl_common as C
+    from agents.mlp import load_actor
+    from agents.registry import policy_path
+    from plants.registry import design_model_weights
+
+    actor, _ = load_actor(policy_path(policy))
+    jac = C.actor_jacobian(actor)
+    out = {}
+    for model in models:
+        w = design_model_weights(model)
+        eig_s, cnt_s, agree = [], [], True
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            n_eig = int(np.sum(np.abs(np.linalg.eigvals(C.linear_loop_matrix(jac, w))) > radius))
+            eig_s.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            n_cnt = C.LoopPoleCount(w, radius).count(jac)
+            cnt_s.append(time.perf_counter() - t0)
+            agree = agree and n_cnt == n_eig
+        out[model] = {"taps": int(w.shape[-1]), "loop_states": int(C.OBS_DIM + C.N_ACT * (w.shape[-1] - 1)),
+                      "eigenvalues_s": float(np.median(eig_s)), "pole_count_s": float(np.median(cnt_s)),
+                      "poles_outside": n_eig, "agree": agree}
+    return {"loop_check": out, "loop_check_setup": f"shipped {policy}, obs = 0, radius {radius}, median of {repeats}"}
+
+
 def machine() -> dict:
     """What the figures were measured on."""
     import platform
@@ -335,7 +372,7 @@ def machine() -> dict:
 def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=RIG_BATCHES,
              per_row_batches=PER_ROW_BATCHES, memory_batch: int = 8192, seconds: float = 0.3, repeats: int = 3,
              identify_seconds: float = 60.0, evaluate: bool = True, cli: bool = True, controllers=CONTROLLER_TIMING,
-             progress=None) -> dict:
+             loop_models=LOOP_CHECK_MODELS, progress=None) -> dict:
     """All figures as one JSON-ready dict (see the module docstring). ``progress(msg)`` reports stages."""
     say = progress or (lambda msg: None)
     report: dict = {"machine": machine(), "seconds_per_repeat": seconds, "repeats": repeats,
@@ -387,6 +424,9 @@ def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=R
     if controllers:
         say("controllers, 30 s at B = 64")
         report.update(controller_timing(controllers, repeats=max(1, min(repeats, 3))))
+    if loop_models:
+        say("loop stability check: eigenvalues and pole count")
+        report.update(loop_check_timing(loop_models, repeats=max(1, min(repeats, 3))))
     report["machine"]["loadavg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     return report
 
@@ -429,4 +469,10 @@ def format_report(rep: dict) -> str:
         lines.append(f"controllers ({rep['controller_timing_setup']}): closed loop | whole evaluate")
         for name, v in rep["controller_timing"].items():
             lines.append(f"  {name:>9}: {v['closed_loop_s']:6.2f} s | {v['evaluate_s']:6.2f} s")
+    if "loop_check" in rep:
+        lines.append(f"loop stability check ({rep['loop_check_setup']}): eigenvalues | pole count")
+        for name, v in rep["loop_check"].items():
+            lines.append(f"  {name:>13} ({v['loop_states']} states): {v['eigenvalues_s']:7.3f} s | "
+                         f"{v['pole_count_s']:7.4f} s, {v['poles_outside']} outside, "
+                         f"{'the same count' if v['agree'] else 'COUNTS DIFFER'}")
     return "\n".join(lines)

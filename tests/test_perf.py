@@ -17,7 +17,7 @@ def test_run_perf_reports_the_contract_keys_with_positive_rates():
     from bench.perf import format_report, run_perf
 
     rep = run_perf(plant_batches=(1, 64), env_batches=(1,), rig_batches=(2,), per_row_batches=(8,), memory_batch=16,
-                   seconds=0.02, repeats=1, identify_seconds=2.0, evaluate=False)
+                   seconds=0.02, repeats=1, identify_seconds=2.0, evaluate=False, loop_models=("fir",))
     assert set(rep["plant_steps_per_s"]) == {"1", "64"}
     for key in ("plant_steps_per_s", "plant_steps_per_cpu_s", "plant_steps_per_s_float64", "fir_per_row_steps_per_s",
                 "rig_steps_per_s"):
@@ -28,6 +28,8 @@ def test_run_perf_reports_the_contract_keys_with_positive_rates():
     assert rep["identify_ls_60s_worst_nmse"] < 1e-3, "the timed identification really identified the plant"
     assert all(positive(v) for v in rep["peak_memory_mb_b16"].values())
     assert rep["machine"]["cpus"] >= 1
+    chk = rep["loop_check"]["fir"]
+    assert chk["agree"] and chk["loop_states"] == 396 and positive(chk["eigenvalues_s"]) and positive(chk["pole_count_s"])
     json.dumps(rep, allow_nan=False)
     assert "fir plant steps/s" in format_report(rep)
 

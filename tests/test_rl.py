@@ -203,6 +203,20 @@ def test_a_set_given_again_overrides_the_earlier_value_and_says_so(capsys):
     assert err == ["--set gamma given again: 0.999 overrides 0.99"]
 
 
+def test_a_whole_number_in_float_notation_sets_an_integer_setting_and_a_fraction_is_refused():
+    """``--set total_steps=4e6`` is 4,000,000 plant-steps; ``--set num_envs=2.5`` is refused, naming it."""
+    from agents.ddpg import DDPGConfig
+    from agents.rl_common import config_from_dict, check_config
+    from bench.commands.train import _parse_sets
+
+    got = _parse_sets(DDPGConfig, ["total_steps=4e6", "gamma=1e0", "tau=5e-3"])
+    assert got == {"total_steps": 4_000_000, "gamma": 1.0, "tau": 0.005}
+    assert type(got["total_steps"]) is int and type(got["gamma"]) is float
+    check_config(config_from_dict(DDPGConfig, got))
+    with pytest.raises(BadInput, match="num_envs must be an integer, got 2.5"):
+        check_config(config_from_dict(DDPGConfig, _parse_sets(DDPGConfig, ["num_envs=2.5"])))
+
+
 def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
     _, out, _ = _train("ddpg", tmp_path)
     p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "td3", "--out", str(out), "--resume"], cwd=ROOT,
@@ -612,6 +626,40 @@ def test_train_command_refuses_a_bad_setting_before_it_starts_and_writes_nothing
 def test_sac_refuses_the_exploration_settings_it_would_ignore(tmp_path):
     with pytest.raises(BadInput, match="explore_white_v do\\(es\\) not apply"):
         _train("sac", tmp_path, explore_white_v=0.1)
+
+
+def test_the_pole_count_by_the_argument_principle_is_the_loop_matrix_eigenvalue_count():
+    """``LoopPoleCount`` (the shield's check) against the oracle, the eigenvalues of
+    ``linear_loop_matrix``: shipped actors' Jacobians at gains 0.5-2 and random ones, on ``fir`` and on
+    a 150-tap cut of ``fir-broadband``, at radii 1e-4 either side of the dominant pole and at fixed
+    ones; every count agrees, from 0 up to hundreds of poles. ``loop_radius_by_count`` finds the
+    dominant pole's radius to 1e-6 and its frequency to 0.1 Hz."""
+    from agents.mlp import load_actor
+    from plants.registry import design_model_weights
+
+    rng = np.random.default_rng(0)
+    jacs = [C.actor_jacobian(load_actor(f"agents/policies/{name}.pt")[0]) * gain
+            for name in ("ddpg", "reinforce-bb") for gain in (0.5, 1.0, 1.4, 2.0)]
+    jacs += [rng.normal(0, 0.05, (4, 200)), rng.normal(0, 0.3, (4, 200))]
+    n_checked, counts = 0, set()
+    for w in (design_model_weights("fir"), design_model_weights("fir-broadband")[:, :, :150]):
+        for jac in jacs:
+            mod = np.abs(np.linalg.eigvals(C.linear_loop_matrix(jac, w)))
+            top = float(mod.max())
+            for radius in (top - 1e-4, top + 1e-4, 0.95, 0.9998, 1.0, 1.05):
+                if not 0.9 <= radius <= 1.5:
+                    continue
+                want = int(np.sum(mod > radius))
+                assert C.LoopPoleCount(w, radius).count(jac) == want, (w.shape, radius, top)
+                n_checked += 1
+                counts.add(want)
+            if 0.9 < top < 1.5:
+                ev = np.linalg.eigvals(C.linear_loop_matrix(jac, w))
+                f_hz = abs(np.angle(ev[np.argmax(np.abs(ev))])) * 1000 / (2 * np.pi)
+                got = C.loop_radius_by_count(jac, w)
+                assert got["radius"] == pytest.approx(top, abs=2e-6)
+                assert got["frequency_hz"] == pytest.approx(f_hz, abs=0.1)
+    assert n_checked > 100 and 0 in counts and max(counts) > 100
 
 
 def test_loop_restore_moves_an_unstable_actor_inside_the_radius_and_leaves_a_stable_one_alone():

@@ -229,7 +229,7 @@ def test_the_stability_shield_takes_back_a_step_across_the_boundary():
     with torch.no_grad():
         out.weight.mul_(1.001)                        # a small step that stays inside
     shield.check(2)
-    assert shield.rollbacks == 1 and shield.last_radius <= 0.999
+    assert shield.rollbacks == 1 and shield.last_radius is None     # accepted: only its poles were counted
     assert shield.summary() == {"across": 1, "tangent": 0, "part": 0, "none": 0, "rollback": 1}
     shield.report()
     assert said[-1] == ("[shield] steps across the loop bound 0.999: 1; the tangent projection kept the rest of 0, "

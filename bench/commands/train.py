@@ -21,7 +21,9 @@ AGENTS = {"ddpg": ("agents.ddpg", "DDPGConfig"), "td3": ("agents.td3", "TD3Confi
 
 def _parse_sets(cls, sets) -> dict:
     """``--set KEY=VALUE`` items -> {KEY: value} (JSON where it parses). A KEY given again overrides the
-    earlier value (so a settings file can be followed by a change), and a line on stderr says so."""
+    earlier value (so a settings file can be followed by a change), and a line on stderr says so. For an
+    integer setting a whole number written as a float (``total_steps=4e6``) is taken as that integer; a
+    fraction is left for the config check to refuse."""
     import dataclasses
     import json
 
@@ -37,6 +39,10 @@ def _parse_sets(cls, sets) -> dict:
             value = json.loads(val)
         except json.JSONDecodeError:
             value = val
+        default = fields[key].default
+        if (isinstance(default, int) and not isinstance(default, bool) and isinstance(value, float)
+                and value.is_integer()):
+            value = int(value)
         if key in out and out[key] != value:
             info(f"--set {key} given again: {value!r} overrides {out[key]!r}")
         out[key] = value
