@@ -30,8 +30,9 @@ dropped.
   one Jacobian instead of a backward pass over the window's samples, 5x less per update.
 - "network" back-propagates through the network at every sample.
 
-The stability shield (``loop_radius_max``, on the training plant's FIR model at obs = 0, checked every
-``loop_check_every`` updates) goes back to the last accepted actor and clears Adam's moments; the
+The stability shield (``loop_radius_max``, on the training plant's FIR model at obs = 0, or on
+``loop_model``, checked every ``loop_check_every`` updates by counting the loop's poles outside the
+bound, ``rl_common.LoopPoleCount``) goes back to the last accepted actor and clears Adam's moments; the
 learning rate is kept. For the last ``lr_end_fraction`` of ``total_steps`` the learning rate is
 ``lr_end``.
 
@@ -72,7 +73,7 @@ class ReinforceConfig(C.CommonConfig):
     loop_radius_max: float = 0.9998
     """Stability shield bound (0 = off)."""
     loop_check_every: int = 4
-    """Updates between two shield checks (each ~0.1 s)."""
+    """Updates between two shield checks (each ~0.01 s on ``fir``, ~0.04 s on ``fir-broadband``)."""
     episode_steps: int = 100_000
     """Steps per episode (the paper's 1e5)."""
     total_steps: int = 64_000_000

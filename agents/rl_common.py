@@ -66,10 +66,11 @@ class CommonConfig:
     ``loop_shield``). Pure DDPG's collapse is a step across the stability boundary out of band, where
     the 50-60 Hz reward cannot see it (agents/policies/README.md)."""
     loop_check_every: int = 100
-    """Updates between two shield checks (each costs ~0.5 s)."""
+    """Updates between two shield checks (a pole count: ~0.01 s on ``fir``, ~0.04 s on ``fir-broadband``)."""
     loop_model: str = ""
     """The FIR model the shield linearises the loop on ("": the training plant). A ``perturbed:TIER``
-    family is not one model: name its nominal, ``fir``, the model every controller here is designed on."""
+    family is not one model: name its nominal, ``fir``, the model every controller here is designed on.
+    Several joined by "+" (``fir+fir-broadband``): the loop must be inside the bound on each of them."""
     loop_shield: str = "rollback"
     """What the shield does to a step across: "rollback" (the last accepted weights; the actor's Adam
     state cleared and its lr halved, for agents with an actor optimizer of their own) or "project" (the
@@ -364,7 +365,8 @@ def check_config(cfg) -> None:
         if bad:
             raise BadInput(f"{name} must be {bad}, got {v!r}")
         if name in _PLANTS and v:
-            parse_plant_name(v)
+            for part in (v.split("+") if name == "loop_model" else [v]):
+                parse_plant_name(part)
     if not cfg.hidden or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in cfg.hidden):
         raise BadInput(f"hidden must be a non-empty list of layer widths >= 1, got {list(cfg.hidden)!r}")
     if cfg.exciter_groups and cfg.num_envs % cfg.exciter_groups:
@@ -754,7 +756,7 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
     plant's taps (4, 5, L), if already at hand (else those of ``plant``). ``obs`` (N, 200) V: use the
     mean of the Jacobians at these observations instead of the one at 0 (the loop around an operating
     point). Above ``LONG_MODEL_TAPS`` taps, by pole counts (``loop_radius_by_count``: the radius to
-    1e-6, the frequency to the count's grid)."""
+    1e-6, the frequency to ~0.01 Hz)."""
     if weights is None:
         from plants.registry import design_model_weights
 
@@ -787,7 +789,7 @@ def actor_jacobian(actor: ActorMLP, obs=None) -> np.ndarray:
 def loop_radius_by_count(jac: np.ndarray, weights: np.ndarray, tol: float = 1e-6, fs_hz: float = 1000.0) -> dict:
     """The loop's dominant pole (``linear_loop_matrix``'s) by bisection on ``LoopPoleCount`` over
     [0.9, 1.5], for long FIR models, where the eigenvalues cost seconds: {"radius" (to ``tol``),
-    "frequency_hz" (to the count's grid, 1000 / 32,768 Hz for 600 taps)}. Outside that range (the
+    "frequency_hz" (``LoopPoleCount.steepest_frequency_hz``)}. Outside that range (the
     contour's R^k scaling would overflow below it), or where a count is not resolved, it falls back to
     the eigenvalues."""
     lo, hi = 0.9, 1.5
@@ -871,12 +873,18 @@ class LoopPoleCount:
         return np.linalg.det(np.eye(4) - self.g_grid @ k_grid)
 
     def steepest_frequency_hz(self, jac: np.ndarray, fs_hz: float = 1000.0) -> float:
-        """Where on the grid p's phase turns fastest, as a frequency in [0, fs/2] Hz: with the radius
-        just inside a pole, that pole's frequency (to the grid's fs / n_grid)."""
-        p = self._p_grid(self._k_taps(jac))
+        """Where p's phase turns fastest, as a frequency in [0, fs/2] Hz: with the radius just inside a
+        pole, that pole's frequency. The grid's steepest step, then 256 points over the three steps
+        around it (to fs / n_grid / 85)."""
+        k_taps = self._k_taps(jac)
+        p = self._p_grid(k_taps)
         i = int(np.argmax(np.abs(np.angle(np.roll(p, -1) / p))))
-        phi = 2 * np.pi * (i + 0.5) / self.n_grid
-        return float(min(phi, 2 * np.pi - phi) * fs_hz / (2 * np.pi))
+        step = 2 * np.pi / self.n_grid
+        phi = np.linspace((i - 1) * step, (i + 2) * step, 257)
+        q = self._p_at(phi, k_taps)
+        j = int(np.argmax(np.abs(np.angle(q[1:] / q[:-1]))))
+        at = (0.5 * (phi[j] + phi[j + 1])) % (2 * np.pi)
+        return float(min(at, 2 * np.pi - at) * fs_hz / (2 * np.pi))
 
     def _p_at(self, phi: np.ndarray, k_taps: np.ndarray) -> np.ndarray:
         """p(R e^{j phi}) by direct evaluation, (len(phi),) complex."""
@@ -1023,8 +1031,12 @@ Jacobian over the latest rollout's observations (PPO), or both, keeping the wors
 
 
 class StabilityShield:
-    """The ``loop_radius_max`` option of the off-policy agents: keeps the actor's linearised loop on
-    the training plant's FIR model inside the radius, by going back to the last accepted weights."""
+    """The ``loop_radius_max`` option of the agents: keeps the actor's linearised loop on the training
+    plant's FIR model (or ``loop_model``'s) inside the radius, by going back to the last accepted
+    weights. A check counts the loop's poles outside the bound (``LoopPoleCount``: 0.008 s for ``fir``,
+    0.034 s for the 600-tap ``fir-broadband``, against 0.09 s and 8.8 s for the loop matrix's
+    eigenvalues, measured on the shipped ``reinforce-bb``); the radius itself, for the log, is computed
+    only when a check fails."""
 
     def __init__(self, actor: ActorMLP, opt_actor, cfg, log=None):
         from plants.registry import design_model_weights
@@ -1033,12 +1045,18 @@ class StabilityShield:
             raise BadInput(f"loop_shield must be one of {', '.join(map(repr, SHIELDS))}, got {cfg.loop_shield!r}")
         if cfg.loop_shield.startswith("tangent") and getattr(cfg, "loop_linearise_at", "zero") != "zero":
             raise BadInput(f"loop_shield={cfg.loop_shield!r} linearises at obs = 0 (loop_linearise_at='zero')")
-        model = getattr(cfg, "loop_model", "") or cfg.plant
-        try:
-            self.weights = design_model_weights(model)
-        except Exception as exc:
-            raise BadInput(f"loop_radius_max needs an FIR model to check the loop on; {model!r}: {exc} "
-                           "(set loop_model, e.g. loop_model=fir, or loop_radius_max=0)") from None
+        self.models = (getattr(cfg, "loop_model", "") or cfg.plant).split("+")
+        self.model_weights = []
+        for model in self.models:
+            try:
+                self.model_weights.append(design_model_weights(model))
+            except Exception as exc:
+                raise BadInput(f"loop_radius_max needs an FIR model to check the loop on; {model!r}: {exc} "
+                               "(set loop_model, e.g. loop_model=fir, or loop_radius_max=0)") from None
+        if len(self.models) > 1 and cfg.loop_shield.startswith("tangent"):
+            raise BadInput(f"loop_shield={cfg.loop_shield!r} projects on one model's poles; loop_model names "
+                           f"{len(self.models)} ({cfg.loop_model!r})")
+        self.weights = self.model_weights[0]
         if getattr(cfg, "loop_linearise_at", "zero") not in LINEARISE_AT:
             raise BadInput(f"loop_linearise_at must be one of {', '.join(map(repr, LINEARISE_AT))}, "
                            f"got {cfg.loop_linearise_at!r}")
@@ -1050,7 +1068,7 @@ class StabilityShield:
         # what became of each step across the bound: the tangent projection alone brought it inside,
         # a fraction of it was kept, none of it, or the actor went back (with its lr halved)
         self.outcomes = {"tangent": 0, "part": 0, "none": 0, "rollback": 0}
-        self.counter = LoopPoleCount(self.weights, cfg.loop_radius_max)
+        self.counters = [LoopPoleCount(w, cfg.loop_radius_max) for w in self.model_weights]
         self.last_radius = None   # the radius at the last failed check (an accepted one only counts poles)
         self.tangent = None     # "tangent": the LoopRestore whose penalty gradient gives the outward direction
 
@@ -1060,20 +1078,24 @@ class StabilityShield:
         return [actor_jacobian(self.actor, x) for x in at]
 
     def _radius(self) -> float:
-        """The loop's radius; "zero+visited": the worse of the two loops. By the eigenvalues for a
-        short model, by bisection on pole counts (``loop_radius_by_count``) for a long one."""
-        small = self.weights.shape[-1] <= LONG_MODEL_TAPS
-        return max(float(np.max(np.abs(np.linalg.eigvals(linear_loop_matrix(j, self.weights))))) if small
-                   else loop_radius_by_count(j, self.weights)["radius"] for j in self._jacobians())
+        """The loop's radius, the worst over the models (and, "zero+visited", the two loops). By the
+        eigenvalues for a short model, by bisection on pole counts (``loop_radius_by_count``) for a long one."""
+        def one(jac, w):
+            if w.shape[-1] <= LONG_MODEL_TAPS:
+                return float(np.max(np.abs(np.linalg.eigvals(linear_loop_matrix(jac, w)))))
+            return loop_radius_by_count(jac, w)["radius"]
+        return max(one(j, w) for j in self._jacobians() for w in self.model_weights)
 
     def _inside(self) -> bool:
-        """No loop pole beyond the bound, by ``LoopPoleCount`` (the eigenvalues where it is unresolved)."""
+        """No loop pole beyond the bound on any model, by ``LoopPoleCount`` (the eigenvalues where it is
+        unresolved)."""
         for jac in self._jacobians():
-            n = self.counter.count(jac)
-            if n is None:
-                n = int(np.sum(np.abs(np.linalg.eigvals(linear_loop_matrix(jac, self.weights))) > self.cfg.loop_radius_max))
-            if n:
-                return False
+            for w, counter in zip(self.model_weights, self.counters):
+                n = counter.count(jac)
+                if n is None:
+                    n = int(np.sum(np.abs(np.linalg.eigvals(linear_loop_matrix(jac, w))) > self.cfg.loop_radius_max))
+                if n:
+                    return False
         return True
 
     def check(self, updates: int) -> None:

@@ -362,15 +362,17 @@ def test_the_broadband_model_sees_the_24hz_instability_that_fir_hides():
 
 
 def test_the_shipped_reinforce_bb_was_selected_inside_the_loop_bound_on_the_broadband_model():
-    """``reinforce-bb`` (REINFORCE at 0.03 V, robust selection on ``fir-broadband``): its obs = 0 loop is
-    inside 0.9998 on both models, where the suite's three 0.03 V actors reach 1.0001-1.0041 at 39 Hz on
-    ``fir-broadband``; and it meets the paper's worst cells on ``fir``/``sim1`` (10 s)."""
+    """``reinforce-bb`` (REINFORCE at 0.03 V, shielded on ``fir`` and ``fir-broadband``, robust selection
+    on ``fir-broadband``): its obs = 0 loop is inside 0.9998 on both models, where the suite's three
+    0.03 V actors reach 1.0001-1.0041 at 39 Hz on ``fir-broadband``; and it meets the paper's worst
+    cells on ``fir``/``sim1`` (10 s)."""
     from bench.evaluate import evaluate
 
     actor, meta = load_actor(POLICY_DIR / "reinforce-bb.pt")
     cfg = meta["provenance"]["config"]
     assert meta["provenance"]["agent"] == "reinforce" and cfg["select_plant"] == "fir-broadband"
     assert cfg["explore_white_v"] == 0.03 and cfg["select_loop_radius_max"] == 0.9998
+    assert cfg["loop_model"] == "fir+fir-broadband" and cfg["loop_radius_max"] == 0.9998
     for model in ("fir", "fir-broadband"):
         assert C.linear_loop_radius(actor, plant=model)["radius"] <= 0.9998, model
     res = evaluate("reinforce-bb", plant="fir", scenario="sim1", seconds=10.0, warmup=2.0).results[0]
@@ -633,7 +635,7 @@ def test_the_pole_count_by_the_argument_principle_is_the_loop_matrix_eigenvalue_
     ``linear_loop_matrix``: shipped actors' Jacobians at gains 0.5-2 and random ones, on ``fir`` and on
     a 150-tap cut of ``fir-broadband``, at radii 1e-4 either side of the dominant pole and at fixed
     ones; every count agrees, from 0 up to hundreds of poles. ``loop_radius_by_count`` finds the
-    dominant pole's radius to 1e-6 and its frequency to 0.1 Hz."""
+    dominant pole's radius to 1e-6 and its frequency to 0.02 Hz."""
     from agents.mlp import load_actor
     from plants.registry import design_model_weights
 
@@ -658,7 +660,7 @@ def test_the_pole_count_by_the_argument_principle_is_the_loop_matrix_eigenvalue_
                 f_hz = abs(np.angle(ev[np.argmax(np.abs(ev))])) * 1000 / (2 * np.pi)
                 got = C.loop_radius_by_count(jac, w)
                 assert got["radius"] == pytest.approx(top, abs=2e-6)
-                assert got["frequency_hz"] == pytest.approx(f_hz, abs=0.1)
+                assert got["frequency_hz"] == pytest.approx(f_hz, abs=0.02)
     assert n_checked > 100 and 0 in counts and max(counts) > 100
 
 

@@ -204,6 +204,35 @@ def test_the_linearised_loop_radius_says_when_a_policy_loop_goes_unstable():
     assert (np.asarray(quick_eval(actor, "fir", "sim1", seconds=3, warmup_s=1)["rms_red_pct"]) < 0).all()
 
 
+def test_the_shield_on_two_models_takes_back_a_loop_that_only_the_second_sees_unstable():
+    """loop_model="fir+fir-broadband": the loop must be inside on both. The shipped ddpg's loop is at
+    0.9965 on ``fir`` and 1.0231 (24 Hz) on ``fir-broadband``: the shield on ``fir`` alone accepts it,
+    on both (in either order) it goes back. A bad model name is refused before anything runs, and the
+    tangent shield, which projects on one model's poles, refuses two."""
+    from agents.ddpg import DDPGConfig
+    from agents.mlp import load_actor
+    from agents.rl_common import StabilityShield, check_config
+    from plants.errors import BadInput
+
+    verdicts = {}
+    for models in ("fir", "fir+fir-broadband", "fir-broadband+fir"):
+        actor, _ = load_actor("agents/policies/ddpg.pt")
+        cfg = DDPGConfig(plant="fir", loop_model=models, loop_radius_max=0.999, loop_check_every=1,
+                         critic_warmup_updates=0)
+        check_config(cfg)
+        shield = StabilityShield(actor, None, cfg, log=lambda m: None)
+        shield.check(1)
+        verdicts[models] = (shield.rollbacks, shield.last_radius)
+    assert verdicts["fir"] == (0, None)
+    for models in ("fir+fir-broadband", "fir-broadband+fir"):
+        assert verdicts[models][0] == 1 and verdicts[models][1] == pytest.approx(1.0231, abs=1e-4)
+    with pytest.raises(BadInput, match="fir-braodband"):
+        check_config(DDPGConfig(loop_model="fir+fir-braodband", loop_radius_max=0.999))
+    with pytest.raises(BadInput, match="projects on one model's poles"):
+        StabilityShield(actor, None, DDPGConfig(loop_model="fir+fir-broadband", loop_radius_max=0.999,
+                                                loop_shield="tangent"))
+
+
 def test_the_stability_shield_takes_back_a_step_across_the_boundary():
     """loop_radius_max: a step that makes the linearised loop unstable is undone (the last accepted
     weights come back, the actor's Adam state is cleared and its learning rate halved); a step that

@@ -81,9 +81,9 @@ floors:
   - {controller: reinforce, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 77}
   - {controller: reinforce, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 58}
   - {controller: reinforce, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 70}
-  # pure RL at 0.03 V, selected on fir-broadband (session 20; 10 s records, emulated on rig): fir/sim1 worst peak
-  # 88.2 %, mean RMS 80.0 %; rig/sim1 worst peak 84.9 %, mean RMS 75.4 %
-  - {controller: reinforce-bb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 80}
-  - {controller: reinforce-bb, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 70}
-  - {controller: reinforce-bb, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 75}
-  - {controller: reinforce-bb, plant: rig, scenario: sim1, metric: mean_rms_pct, min: 65}
+  # pure RL at 0.03 V, shielded on fir and fir-broadband, selected on fir-broadband (session 21; the leaderboard's
+  # cells, emulated on rig): fir/sim1 worst peak 89.6 %, mean RMS 81.8 %; rig/sim1 worst peak 87.3 %, mean RMS 79.7 %
+  - {controller: reinforce-bb, plant: fir, scenario: sim1, metric: worst_peak_pct, min: 82}
+  - {controller: reinforce-bb, plant: fir, scenario: sim1, metric: mean_rms_pct, min: 74}
+  - {controller: reinforce-bb, plant: rig, scenario: sim1, metric: worst_peak_pct, min: 80}
+  - {controller: reinforce-bb, plant: rig, scenario: sim1, metric: mean_rms_pct, min: 72}
