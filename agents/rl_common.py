@@ -743,7 +743,7 @@ def discounted_path_alignment(weights: np.ndarray, gamma: float, freqs_hz, fs_hz
 
 LONG_MODEL_TAPS = 100
 """Above this many taps the loop's radius comes from pole counts (``loop_radius_by_count``), not from
-the loop matrix's eigenvalues (0.09 s for ``fir``'s 50 taps, 8-12 s for ``fir-broadband``'s 600)."""
+the loop matrix's eigenvalues (0.07-0.09 s for ``fir``'s 50 taps, 7.5-8.8 s for ``fir-broadband``'s 600)."""
 
 
 def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.0, weights=None,
@@ -762,13 +762,22 @@ def linear_loop_radius(actor: ActorMLP, plant: str = "fir", fs_hz: float = 1000.
 
         weights = design_model_weights(plant)
     jac = actor_jacobian(actor, obs)
+    return {**loop_dominant_pole(jac, weights, fs_hz), "gain_norm": float(np.linalg.norm(jac))}
+
+
+def loop_dominant_pole(jac: np.ndarray, weights: np.ndarray, fs_hz: float = 1000.0) -> dict:
+    """{"radius", "frequency_hz"} of the largest pole of ``linear_loop_matrix(jac, weights)``: its
+    eigenvalues up to ``LONG_MODEL_TAPS`` taps, bisection on pole counts above (``loop_radius_by_count``)."""
     weights = np.asarray(weights)
     if weights.shape[-1] > LONG_MODEL_TAPS:
-        return {**loop_radius_by_count(jac, weights, fs_hz=fs_hz), "gain_norm": float(np.linalg.norm(jac))}
+        return loop_radius_by_count(jac, weights, fs_hz=fs_hz)
+    return _eigen_dominant_pole(jac, weights, fs_hz)
+
+
+def _eigen_dominant_pole(jac: np.ndarray, weights: np.ndarray, fs_hz: float) -> dict:
     ev = np.linalg.eigvals(linear_loop_matrix(jac, weights))
     i = int(np.argmax(np.abs(ev)))
-    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi)),
-            "gain_norm": float(np.linalg.norm(jac))}
+    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi))}
 
 
 def actor_jacobian(actor: ActorMLP, obs=None) -> np.ndarray:
@@ -803,9 +812,7 @@ def loop_radius_by_count(jac: np.ndarray, weights: np.ndarray, tol: float = 1e-6
         else:
             return {"radius": 0.5 * (lo + hi),
                     "frequency_hz": LoopPoleCount(weights, lo).steepest_frequency_hz(jac, fs_hz)}
-    ev = np.linalg.eigvals(linear_loop_matrix(jac, weights))
-    i = int(np.argmax(np.abs(ev)))
-    return {"radius": float(np.abs(ev[i])), "frequency_hz": float(abs(np.angle(ev[i])) * fs_hz / (2 * np.pi))}
+    return _eigen_dominant_pole(jac, weights, fs_hz)
 
 
 def linear_loop_matrix(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -829,8 +836,8 @@ def linear_loop_matrix(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 class LoopPoleCount:
     """How many poles the loop of ``linear_loop_matrix`` has outside a radius, by the argument principle
-    instead of the loop matrix's eigenvalues (which cost ~O((200 + 4 L)^3): 10-12 s for the 600-tap
-    ``fir-broadband``).
+    instead of the loop matrix's eigenvalues (which cost ~O((200 + 4 L)^3): 7.5-8.8 s for the 600-tap
+    ``fir-broadband`` here).
 
     The loop u = K y, y = G u + d (G(w) = sum_k G_k w^k the secondary paths, K(w) = sum_i J_i w^i the
     actor's Jacobian on y(n-i), i = 1..50, w = z^-1) has characteristic polynomial p(w) =
@@ -858,7 +865,6 @@ class LoopPoleCount:
             raise BadInput(f"LoopPoleCount: n_grid {self.n_grid} below the {g.shape[-1]} taps")
         # G on the grid: sum_k c_k e^{+j phi_m k} = N * ifft(c)
         self.g_grid = np.moveaxis(np.fft.ifft(self.g_taps, n=self.n_grid, axis=-1) * self.n_grid, -1, 0)
-        self.refined = 0
 
     def _k_taps(self, jac: np.ndarray) -> np.ndarray:
         """(4 act, 4 sens, 50): K_i = J[:, 4(i-1):4i] scaled by R^i."""
@@ -896,7 +902,6 @@ class LoopPoleCount:
 
     def _phase_change(self, phi_a, p_a, phi_b, p_b, k_taps, depth) -> float:
         """Phase change of p from phi_a to phi_b, subdividing while a step exceeds MAX_STEP_RAD."""
-        self.refined += 1
         if depth > self.MAX_DEPTH:
             return math.nan
         phi = np.linspace(phi_a, phi_b, self.SPLIT + 1)
@@ -1033,10 +1038,10 @@ Jacobian over the latest rollout's observations (PPO), or both, keeping the wors
 class StabilityShield:
     """The ``loop_radius_max`` option of the agents: keeps the actor's linearised loop on the training
     plant's FIR model (or ``loop_model``'s) inside the radius, by going back to the last accepted
-    weights. A check counts the loop's poles outside the bound (``LoopPoleCount``: 0.008 s for ``fir``,
-    0.034 s for the 600-tap ``fir-broadband``, against 0.09 s and 8.8 s for the loop matrix's
-    eigenvalues, measured on the shipped ``reinforce-bb``); the radius itself, for the log, is computed
-    only when a check fails."""
+    weights. A check counts the loop's poles outside the bound (``LoopPoleCount``: 0.006 s for ``fir``,
+    0.035 s for the 600-tap ``fir-broadband``, against 0.07 s and 7.5 s for the loop matrix's
+    eigenvalues, measured on the shipped ``reinforce-bb``, ``bench.perf.loop_check_timing``); the radius
+    itself, for the log, is computed only when a check fails."""
 
     def __init__(self, actor: ActorMLP, opt_actor, cfg, log=None):
         from plants.registry import design_model_weights
@@ -1080,11 +1085,7 @@ class StabilityShield:
     def _radius(self) -> float:
         """The loop's radius, the worst over the models (and, "zero+visited", the two loops). By the
         eigenvalues for a short model, by bisection on pole counts (``loop_radius_by_count``) for a long one."""
-        def one(jac, w):
-            if w.shape[-1] <= LONG_MODEL_TAPS:
-                return float(np.max(np.abs(np.linalg.eigvals(linear_loop_matrix(jac, w)))))
-            return loop_radius_by_count(jac, w)["radius"]
-        return max(one(j, w) for j in self._jacobians() for w in self.model_weights)
+        return max(loop_dominant_pole(j, w)["radius"] for j in self._jacobians() for w in self.model_weights)
 
     def _inside(self) -> bool:
         """No loop pole beyond the bound on any model, by ``LoopPoleCount`` (the eigenvalues where it is
