@@ -320,6 +320,13 @@ _NONNEG = ("train_sensor_noise_v", "explore_white_v", "explore_sigma_init_v", "e
 _UNIT = {"gamma": (False, True), "tau": (False, True), "gae_lambda": (True, True),
          "lr_end_fraction": (True, True), "loop_radius_max": (True, True),
          "select_loop_radius_max": (True, True)}   # (0 allowed, 1 allowed)
+# upper bounds on what allocates memory in proportion (rows, widths, stored transitions, samples): a
+# mistyped size is refused with its bound before anything tries to allocate terabytes
+_MAX = {"num_envs": 16_384, "batch_size": 1_048_576, "buffer_size": 10_000_000, "minibatch": 1_048_576,
+        "rollout_steps": 100_000, "window_steps": 100_000, "horizon": 100_000, "n_step": 100_000,
+        "bc_rows": 16_384, "bc_steps": 1_000_000, "select_members": 4_096, "threads": 1_024,
+        "eval_seconds": 3_600.0}
+MAX_HIDDEN_WIDTH = 8_192
 _CHOICES = {"select": ("final", "sim1-worst-psd"), "loss_function": ("smooth_l1", "l2", "l1")}
 _PLANTS = ("plant", "eval_plant", "loop_model", "select_plant", "bc_plant")
 
@@ -360,15 +367,22 @@ def check_config(cfg) -> None:
             zero, one = _UNIT[name]
             if not ((0 < v or (zero and v == 0)) and (v < 1 or (one and v == 1))):
                 bad = f"in {'[' if zero else '('}0, 1{']' if one else ')'}"
+        if name in _MAX and v > _MAX[name]:
+            bad = f"at most {_MAX[name]:,}"
         if name in _CHOICES and v not in _CHOICES[name]:
             bad = f"one of {', '.join(map(repr, _CHOICES[name]))}"
         if bad:
             raise BadInput(f"{name} must be {bad}, got {v!r}")
         if name in _PLANTS and v:
-            for part in (v.split("+") if name == "loop_model" else [v]):
+            parts = v.split("+") if name == "loop_model" else [v]
+            if not all(parts):
+                raise BadInput(f"{name} must be model names joined by '+', got {v!r}")
+            for part in parts:
                 parse_plant_name(part)
-    if not cfg.hidden or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in cfg.hidden):
-        raise BadInput(f"hidden must be a non-empty list of layer widths >= 1, got {list(cfg.hidden)!r}")
+    if not cfg.hidden or any(not isinstance(h, int) or isinstance(h, bool) or not 1 <= h <= MAX_HIDDEN_WIDTH
+                             for h in cfg.hidden):
+        raise BadInput(f"hidden must be a non-empty list of layer widths in 1..{MAX_HIDDEN_WIDTH:,}, "
+                       f"got {list(cfg.hidden)!r}")
     if cfg.exciter_groups and cfg.num_envs % cfg.exciter_groups:
         raise BadInput(f"exciter_groups must be 0 or a divisor of num_envs {cfg.num_envs}, got {cfg.exciter_groups}")
     if getattr(cfg, "select_loop_radius_max", 0.0):

@@ -130,6 +130,10 @@ class Evaluation:
     warmup_samples: int
 
 
+MAX_ROW_SECONDS = 36_000.0
+"""Most plant time one ``evaluate`` keeps (rows x seconds; 10 h at 1 kHz, about 6 GB for the two runs)."""
+
+
 def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "sim1", seconds: float = 30.0,
              warmup: float = 5.0, seed: int = 0, batch: int = 1, model: str = "fir",
              options: dict | None = None) -> Evaluation:
@@ -144,6 +148,11 @@ def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "
         raise BadInput(f"--warmup must be >= 0, got {warmup}")
     if batch < 1:
         raise BadInput(f"--batch must be >= 1, got {batch}")
+    if seed < 0:
+        raise BadInput(f"--seed must be >= 0, got {seed}")
+    if batch * (warmup + seconds) > MAX_ROW_SECONDS:
+        raise BadInput(f"--batch x (--warmup + --seconds) must be at most {MAX_ROW_SECONDS:,.0f} s of plant time "
+                       f"(both runs are kept in memory), got {batch} x {warmup + seconds:g} s")
     scen = make_scenario(scenario)
     plant_obj = make_plant(plant, batch_size=batch, seed=seed)
     fs = plant_obj.fs_hz

@@ -248,14 +248,21 @@ def render_markdown(doc: dict, suite, figures: dict) -> str:
     for (plant, scen), (path, leader) in figures.get("psd", {}).items():
         lines += [f"## PSD before/after: `{leader}` on `{plant}` / `{scen}` (like the paper's Figure 10)", "",
                   f"![PSD of {leader} on {plant}/{scen}]({path})", ""]
-    if doc["unavailable"]:
-        lines += ["## Not measured (not available in this version)", ""]
-        lines += [f"- `{lab}`: {reason}" for lab, reason in doc["unavailable"].items()] + [""]
-    if doc["failed"]:
-        lines += ["## Failed cells", ""]
-        lines += [f"- `{f['controller']}` / `{f['plant']}` / `{f['scenario']}` / seed {f['seed']}: {f['error']}"
-                  for f in doc["failed"]] + [""]
+    lines += unavailable_failed_lines(doc)
     return "\n".join(lines)
+
+
+def unavailable_failed_lines(doc: dict) -> list[str]:
+    """The page's sections for the controllers not measured and the cells that failed (none if neither)."""
+    out = []
+    if doc["unavailable"]:
+        out += ["## Not measured (not available in this version)", ""]
+        out += [f"- `{lab}`: {reason}" for lab, reason in doc["unavailable"].items()] + [""]
+    if doc["failed"]:
+        out += ["## Failed cells", ""]
+        out += [f"- `{f['controller']}` / `{f['plant']}` / `{f['scenario']}` / seed {f['seed']}: {f['error']}"
+                for f in doc["failed"]] + [""]
+    return out
 
 
 # ---------------------------------------------------------------- figures

@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.leaderboard import _f, _plt, _save, cell_numbers, commit_id, generated_line, plant_group, psd_figure
+from bench.leaderboard import (_f, _plt, _save, cell_numbers, commit_id, generated_line, plant_group, psd_figure,
+                               unavailable_failed_lines)
 from plants.fileio import atomic_write_json, atomic_write_text
 from plants.machine import machine_info
 
@@ -213,7 +214,7 @@ def render_robustness(doc: dict, suite, figure: str | None, wall_s: float | None
                   "`||H_member - H_fir||_F / ||H_fir||_F` (16 actuator-to-sensor paths, 0.1 Hz grid); one point "
                   "per member; y below -100 % drawn at -100 %; unbounded loops as crosses at the bottom.", "",
                   f"![reduction against perturbation size]({figure})", ""]
-    lines += _unavailable_failed(doc)
+    lines += unavailable_failed_lines(doc)
     return "\n".join(lines)
 
 
@@ -229,16 +230,6 @@ def _ranges(ks: list) -> str:
     return ", ".join(out)
 
 
-def _unavailable_failed(doc: dict) -> list:
-    out = []
-    if doc["unavailable"]:
-        out += ["## Not measured (not available in this version)", ""]
-        out += [f"- `{lab}`: {reason}" for lab, reason in doc["unavailable"].items()] + [""]
-    if doc["failed"]:
-        out += ["## Failed cells", ""]
-        out += [f"- `{f['controller']}` / `{f['plant']}` / `{f['scenario']}` / seed {f['seed']}: {f['error']}"
-                for f in doc["failed"]] + [""]
-    return out
 
 
 def robustness_figure(doc: dict, suite, path: Path) -> bool:
@@ -496,7 +487,7 @@ def render_sim2real(doc: dict, suite, figures: dict) -> str:
         lines += [f"- `{t['label']}`: {t['agent']} trained on `{t['trained_on']}`, {t['steps']} steps, seeds "
                   f"{t['seeds']}: not run ({doc['unavailable'].get(t['label'], '')})" for t in doc["training_not_run"]]
         lines.append("")
-    lines += _unavailable_failed(doc)
+    lines += unavailable_failed_lines(doc)
     return "\n".join(lines)
 
 

@@ -566,6 +566,8 @@ def _config(agent, **kw):
     (dict(threads=0), "threads must be >= 1"),
     (dict(hidden=(200, 0)), "hidden must be a non-empty list of layer widths"),
     (dict(hidden=()), "hidden must be a non-empty list"),
+    (dict(hidden=(200, 1_000_000)), r"hidden must be a non-empty list of layer widths in 1..8,192"),
+    (dict(num_envs=100_000_000), "num_envs must be at most 16,384, got 100000000"),
     (dict(reward_scale=-1.0), "reward_scale must be 'auto' or a number > 0"),
     (dict(exciter_groups=3), "exciter_groups must be 0 or a divisor of num_envs 64, got 3"),
     (dict(select="best"), "select must be one of 'final', 'sim1-worst-psd'"),
@@ -584,6 +586,8 @@ def test_every_agent_refuses_a_setting_of_the_wrong_type_or_range_naming_it(agen
 @pytest.mark.parametrize("agent, setting, message", [
     ("ddpg", dict(tau=0.0), r"tau must be in \(0, 1\]"), ("ddpg", dict(batch_size=0), "batch_size must be >= 1"),
     ("ddpg", dict(n_step=0), "n_step must be >= 1"), ("ddpg", dict(buffer_size=0), "buffer_size must be >= 1"),
+    ("ddpg", dict(buffer_size=10**9), "buffer_size must be at most 10,000,000"),
+    ("ddpg", dict(loop_model="fir+"), "loop_model must be model names joined by '\\+', got 'fir\\+'"),
     ("ddpg", dict(lr_actor=-1e-5), "lr_actor must be >= 0"), ("ddpg", dict(loss_function="huber"), "loss_function"),
     ("ddpg", dict(explore_band_hz=(60.0, 50.0)), "explore_band_hz must be"),
     ("ddpg", dict(loop_radius_max=1.5), r"loop_radius_max must be in \[0, 1\]"),
