@@ -220,7 +220,8 @@ def train(cfg: PPOConfig, out, resume: bool = False, progress: bool = True, log=
             if steps >= next_eval:
                 next_eval = C.next_multiple(steps, cfg.eval_every_steps)
                 best, time_to_threshold = C.periodic_eval(AGENT, a["actor"], cfg, steps, wall(), evals, curve, best,
-                                                          time_to_threshold, lambda m: bar.bar.write(m, file=sys.stderr), rr)
+                                                          time_to_threshold, lambda m: bar.bar.write(m, file=sys.stderr), rr,
+                                                          shield=shield)
             if time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
                 finish()
                 last_ckpt = time.perf_counter()

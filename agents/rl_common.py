@@ -1101,6 +1101,10 @@ class StabilityShield:
         eigenvalues for a short model, by bisection on pole counts (``loop_radius_by_count``) for a long one."""
         return max(loop_dominant_pole(j, w)["radius"] for j in self._jacobians() for w in self.model_weights)
 
+    def inside(self) -> bool:
+        """Whether the actor's loop is inside the bound now, on every model (no step is undone)."""
+        return self._inside()
+
     def _inside(self) -> bool:
         """No loop pole beyond the bound on any model, by ``LoopPoleCount`` (the eigenvalues where it is
         unresolved)."""
@@ -1842,8 +1846,9 @@ def selection_score(ev: dict) -> float:
     RMS reduction is > 0. Robust (``ev["select"]`` holds a ``quick_eval`` of the selection members):
     min(that nominal score, the worst member's worst PSD-peak cell, the worst member's worst RMS cell),
     eligible when both runs are stable (and, where checked, the loop on the selection model is inside
-    its bound: ``sel["loop_ok"]``)."""
-    if not ev["stable"] or min(ev["rms_red_pct"]) <= 0:
+    its bound: ``sel["loop_ok"]``). Either way, an actor whose loop the training's shield found outside
+    its bound (``ev["shield_ok"]`` False) is not eligible."""
+    if not ev["stable"] or min(ev["rms_red_pct"]) <= 0 or not ev.get("shield_ok", True):
         return -math.inf
     score = ev["worst_psd_pct"]
     sel = ev.get("select")
@@ -1877,14 +1882,19 @@ class RerunCurve:
 
 
 def periodic_eval(agent: str, actor: ActorMLP, cfg, steps: int, wall_s: float, evals: list, curve: Curve,
-                  best: dict, time_to_threshold, write: Callable[[str], None], rr: "RerunCurve | None" = None) -> tuple[dict, Any]:
+                  best: dict, time_to_threshold, write: Callable[[str], None], rr: "RerunCurve | None" = None,
+                  shield: "StabilityShield | None" = None) -> tuple[dict, Any]:
     """The on-policy agents' (ppo, reinforce) periodic sim1 evaluation of ``actor``: ``quick_eval`` (and
     on `fir` its obs = 0 loop), appended to ``evals`` and the curve, one line to ``write``, a scalar to
     ``rr``. Returns (best, time_to_threshold), updated: the best stable actor that lowers every RMS, by
     its worst PSD-peak cell, and the first evaluation with worst peak >= 62.24 % and every RMS >= 49.1 %
     (the paper's worst cells of Tables 2 and 1). With ``cfg.select_plant`` the best is kept by the
-    robust score of ``selection_score`` (also ``select_members`` runs on that plant)."""
+    robust score of ``selection_score`` (also ``select_members`` runs on that plant). With ``shield``, the
+    actor is checked against its bound too: the shield checks every few updates, so an evaluated actor
+    can lie past it, and such an actor is not selected (the check undoes nothing)."""
     ev = quick_eval(actor, cfg.eval_plant, "sim1", cfg.eval_seconds)
+    if shield is not None:
+        ev["shield_ok"] = shield.inside()
     if cfg.eval_plant == "fir":
         ev["loop"] = linear_loop_radius(actor)
     if getattr(cfg, "select_plant", ""):
@@ -1903,7 +1913,8 @@ def periodic_eval(agent: str, actor: ActorMLP, cfg, steps: int, wall_s: float, e
           f"; linearised loop radius {ev['loop']['radius']:.4f} at {ev['loop']['frequency_hz']:.1f} Hz") +
           ("" if "select" not in ev else f"; {cfg.select_plant} worst member: PSD-peak "
            f"{ev['select']['worst_member_psd_pct']:.1f} %, RMS {ev['select']['worst_member_rms_pct']:.1f} %"
-           + select_loop_text(ev["select"])))
+           + select_loop_text(ev["select"])) + ("" if ev.get("shield_ok", True) else
+          f"; past the shield's bound {cfg.loop_radius_max} (not eligible)"))
     if rr is not None:
         rr.log("eval/sim1_worst_psd_pct", steps, ev["worst_psd_pct"])
     return best, time_to_threshold

@@ -336,3 +336,28 @@ def test_the_actor_can_see_the_sensors_at_its_own_scale_while_the_critic_keeps_o
     back, _ = load_actor(tmp_path / "a.pt")
     obs = 0.1 * torch.randn(8, 200)
     assert back.obs_scale == 1.0 and torch.allclose(back(obs), actor(obs))
+
+
+def test_a_periodic_evaluation_of_an_actor_past_the_shields_bound_is_not_selected():
+    """The on-policy agents' shield checks every few updates, so an evaluation can fall on an actor past
+    the bound. ``periodic_eval`` checks it (undoing nothing) and such an actor is never kept: the shipped
+    ddpg is inside 0.999 on ``fir`` and past it on ``fir+fir-broadband`` (1.0231 at 24 Hz)."""
+    from agents.mlp import load_actor
+    from agents.reinforce import ReinforceConfig
+    from agents.rl_common import Curve, StabilityShield, periodic_eval, selection_score
+
+    kept = {}
+    for models in ("fir", "fir+fir-broadband"):
+        actor, _ = load_actor("agents/policies/ddpg.pt")
+        before = {k: v.clone() for k, v in actor.state_dict().items()}
+        cfg = ReinforceConfig(plant="fir", loop_model=models, loop_radius_max=0.999, eval_seconds=0.5)
+        shield = StabilityShield(actor, None, cfg, log=lambda m: None)
+        lines, evals = [], []
+        best, _ = periodic_eval("reinforce", actor, cfg, 1000, 1.0, evals, Curve(), {"score": -np.inf}, None,
+                                lines.append, shield=shield)
+        ev = evals[0][1]
+        kept[models] = (ev["shield_ok"], "state" in best, selection_score(ev))
+        assert all(torch.equal(v, actor.state_dict()[k]) for k, v in before.items())   # nothing undone
+        assert ("not eligible" in lines[0]) == (not ev["shield_ok"])
+    assert kept["fir"][:2] == (True, True) and kept["fir"][2] > 90      # the clone's worst cell on sim1
+    assert kept["fir+fir-broadband"] == (False, False, -np.inf)
