@@ -89,16 +89,22 @@ def load_actor(path: str | Path) -> tuple[ActorMLP, dict[str, Any]]:
         raise BadInput(f"{path}: no such actor file")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated or not a torch file
-        raise BadInput(f"{path}: not a readable actor file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+    except Exception as exc:  # truncated, empty or not a torch file
+        first = (str(exc).splitlines() or [""])[0][:120]
+        raise BadInput(f"{path}: not a readable actor file ({type(exc).__name__}{': ' if first else ''}{first})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise BadInput(f"{path}: not an avcbench actor file (expected format {FORMAT!r})")
     try:
+        dims = [int(payload["obs_dim"]), *(int(h) for h in payload["hidden"]), int(payload["act_dim"])]
+        for k in range(len(dims) - 1):  # before allocating: the declared widths are those of the stored weights
+            shape = tuple(payload["state_dict"][f"net.{2 * k}.weight"].shape)
+            if shape != (dims[k + 1], dims[k]):
+                raise ValueError(f"layer {k} declared {dims[k]} -> {dims[k + 1]}, stored weight {shape}")
         actor = ActorMLP(int(payload["obs_dim"]), int(payload["act_dim"]), tuple(payload["hidden"]),
                          float(payload["obs_scale"]), float(payload["action_scale_v"]))
         actor.load_state_dict(payload["state_dict"])
     except Exception as exc:
-        raise BadInput(f"{path}: actor weights do not match their declared shape ({str(exc).splitlines()[0][:160]})") from None
+        raise BadInput(f"{path}: actor weights do not match their declared shape ({(str(exc).splitlines() or [''])[0][:160]})") from None
     if actor.obs_dim != OBS_DIM or actor.act_dim != N_ACTUATORS:
         raise BadInput(f"{path}: actor maps {actor.obs_dim} -> {actor.act_dim}, expected {OBS_DIM} -> {N_ACTUATORS}")
     observe = payload.get("observe", {"kind": "sensors", "model": None})

@@ -1420,7 +1420,8 @@ def load_checkpoint(path: str | Path, agent: str | None = None) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise BadInput(f"{path}: not a readable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:100]})") from None
+        first = (str(exc).splitlines() or [""])[0][:100]   # an empty file's error has no text
+        raise BadInput(f"{path}: not a readable checkpoint ({type(exc).__name__}{': ' if first else ''}{first})") from None
     if not isinstance(payload, dict) or payload.get("format") != CKPT_FORMAT:
         raise BadInput(f"{path}: not an avcbench training checkpoint (expected format {CKPT_FORMAT!r})")
     if agent is not None and payload.get("agent") != agent:

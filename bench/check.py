@@ -102,6 +102,8 @@ def load_results(path: str | Path) -> dict:
         return json.loads(p.read_text())
     except FileNotFoundError:
         raise BadInput(f"leaderboard results {p} does not exist (run `avcbench bench SUITE` and commit it)") from None
+    except OSError as exc:
+        raise BadInput(f"leaderboard results {p}: cannot read it ({exc.strerror or type(exc).__name__})") from None
     except ValueError as exc:
         raise BadInput(f"leaderboard results {p}: not valid JSON ({exc})") from None
 

@@ -144,7 +144,7 @@ def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "
 
     if not seconds > 0:
         raise BadInput(f"--seconds must be > 0, got {seconds}")
-    if warmup < 0:
+    if not warmup >= 0:
         raise BadInput(f"--warmup must be >= 0, got {warmup}")
     if batch < 1:
         raise BadInput(f"--batch must be >= 1, got {batch}")

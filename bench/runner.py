@@ -52,7 +52,7 @@ import numpy as np
 
 from bench.suite import Cell, ControllerSpec, Suite, TrainSpec, training_status
 from plants.errors import BadInput
-from plants.fileio import atomic_path, atomic_save_npz, atomic_write_json
+from plants.fileio import atomic_path, atomic_save_npz, atomic_write_json, make_folder
 
 ROOT = Path(__file__).resolve().parent.parent
 PSD_MAX_HZ = 200.0
@@ -468,9 +468,19 @@ class _Ray:
             self.ray.shutdown()
 
 
-def make_executor(backend: str, jobs: int):
+MAX_LOCAL_JOBS = 256
+"""Most worker processes of the local backend (the pool forks them all at once)."""
+
+
+def _check_jobs(backend: str, jobs: int) -> None:
     if jobs < 1:
         raise BadInput(f"--jobs must be >= 1, got {jobs}")
+    if backend == "local" and jobs > MAX_LOCAL_JOBS:
+        raise BadInput(f"--jobs {jobs}: the local backend runs at most {MAX_LOCAL_JOBS} worker processes")
+
+
+def make_executor(backend: str, jobs: int):
+    _check_jobs(backend, jobs)
     if backend == "local":
         return _Local(jobs)
     if backend == "ray":
@@ -521,16 +531,27 @@ def _progress(total: int, desc: str, enabled: bool):
                 dynamic_ncols=True)
 
 
+def check_run(suite: Suite, backend: str, jobs: int) -> None:
+    """Refuse a backend, a worker count or a cell's plant time that ``run_suite`` cannot run (``BadInput``)."""
+    from bench.evaluate import MAX_ROW_SECONDS
+
+    if backend not in ("local", "ray"):
+        raise BadInput(f"--backend must be local or ray, got {backend!r}")
+    _check_jobs(backend, jobs)
+    for cell in suite.cells:
+        rows, ev = (cell.batch.size if cell.batch else 1), cell.evaluation
+        if rows * (ev.warmup + ev.seconds) > MAX_ROW_SECONDS:
+            raise BadInput(f"{suite.path}: {cell.title()}: {rows} row(s) x (warmup + seconds) {ev.warmup + ev.seconds:g} s "
+                           f"is more than {MAX_ROW_SECONDS:,.0f} s of plant time in one run")
+
+
 def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: int = 2,
               rerun_dir: str | Path | None = None, progress: bool = True) -> SuiteRun:
     """Run every cell of ``suite`` not already cached in ``out_dir``; write records and the aggregate.
 
     Never raises for a crashing cell (it is recorded as failed); raises ``BadInput`` for bad arguments
     before anything runs."""
-    if backend not in ("local", "ray"):
-        raise BadInput(f"--backend must be local or ray, got {backend!r}")
-    if jobs < 1:
-        raise BadInput(f"--jobs must be >= 1, got {jobs}")
+    check_run(suite, backend, jobs)
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     cells_dir = out_dir / "cells"
@@ -539,8 +560,7 @@ def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: i
             from bench.recording import record_evaluation  # noqa: F401 - checked before anything runs
         except ImportError:
             raise BadInput("--rerun needs bench.recording, which is not available in this version") from None
-        rerun_dir = Path(rerun_dir)
-        rerun_dir.mkdir(parents=True, exist_ok=True)
+        rerun_dir = make_folder(rerun_dir, "--rerun")
     executor = None
     try:
         # 1. retraining (``train`` controllers), cached by its own key

@@ -50,8 +50,8 @@ its controller on SIM_PLANT and on ``rig`` with the same drive (``bench.sim2real
 the record holds the rig result and the NMSE of the sensor and actuator signals between the two.
 
 Everything is checked before a cell runs: an unknown key (a typo), an unknown controller, plant or
-scenario, an empty list, a zero training budget, a seed list that is not a list of integers >= 0 —
-each raises ``BadInput`` naming the file and line.
+scenario, an empty list, a zero training budget, a seed list that is not a list of integers >= 0, more
+than ``MAX_CELLS`` cells — each raises ``BadInput`` naming the file and line.
 """
 from __future__ import annotations
 
@@ -82,6 +82,7 @@ STUDIES = ("robustness", "sim2real")
 PSD_KEYS = ("plant", "scenario")
 FLOOR_KEYS = ("controller", "plant", "scenario", "metric", "min")
 DEFAULT_EVAL = {"seconds": 30.0, "warmup": 5.0, "model": "fir"}
+MAX_CELLS = 100_000  # cells of one suite (and seeds or members of one entry); the shipped ones have < 5,000
 
 
 # ---------------------------------------------------------------- YAML with line numbers
@@ -160,9 +161,15 @@ def load_yaml(path: Path) -> Any:
     """Parse ``path`` into LDict/LList/scalars; syntax errors become ``BadInput`` with the line."""
     try:
         text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInput(f"suite file {path}: not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r})") from None
     except OSError as exc:
         raise BadInput(f"suite file {path}: cannot read it ({exc.strerror})") from None
-    loader = _LineLoader(text)
+    try:
+        loader = _LineLoader(text)
+    except yaml.reader.ReaderError as exc:  # a control character: the file is not text
+        line = text.count("\n", 0, exc.position) + 1
+        raise BadInput(f"{path}:{line}: not valid YAML (character #x{exc.character:04x}: {exc.reason})") from None
     loader.name = str(path)
     try:
         return loader.get_single_data()
@@ -332,7 +339,7 @@ class Suite:
 
 def controller_status(name: str) -> str | None:
     """None when controller ``name`` can be built here; else why not ("not available ...").
-    Raises ``BadInput`` for a name that no registry knows (a typo)."""
+    Raises ``BadInput`` for a name that no registry knows (a typo) or an actor file that cannot be read."""
     from agents import registry
 
     if name in registry._EXTRA:
@@ -348,7 +355,12 @@ def controller_status(name: str) -> str | None:
     if name in registry._external():
         return None
     if name.endswith(".pt") or Path(name).is_file():
-        return None if Path(name).is_file() else f"checkpoint {name} does not exist"
+        if not Path(name).is_file():
+            return f"checkpoint {name} does not exist"
+        from agents.mlp import load_actor
+
+        load_actor(name)   # a damaged file raises BadInput here, not in every cell
+        return None
     raise BadInput(f"unknown controller {name!r}; accepted: {', '.join(registry.controller_names())}, "
                    "or a path to an actor file")
 
@@ -402,9 +414,11 @@ class _Parser:
             raise self.err(line, f"{what} must be {'>' if strict else '>='} {minimum:g}, got {value!r}")
         return float(value)
 
-    def integer(self, value, line: int, what: str, minimum: int) -> int:
+    def integer(self, value, line: int, what: str, minimum: int, maximum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
             raise self.err(line, f"{what} must be an integer >= {minimum}, got {value!r}")
+        if maximum is not None and value > maximum:
+            raise self.err(line, f"{what} must be at most {maximum:,}, got {value!r}")
         return int(value)
 
     def name(self, value, line: int, what: str) -> str:
@@ -437,8 +451,15 @@ class _Parser:
             kind, args = parse_plant_name(name)
         except BadInput as exc:
             raise self.err(line, str(exc)) from None
-        if kind == "fir" and args.get("path") and not Path(args["path"]).is_file():
-            raise self.err(line, f"plant {name!r}: plant file {args['path']} does not exist")
+        if kind == "fir" and args.get("path"):
+            if not Path(args["path"]).is_file():
+                raise self.err(line, f"plant {name!r}: plant file {args['path']} does not exist")
+            from plants.fir import load_plant_file
+
+            try:
+                load_plant_file(args["path"])   # a damaged file is refused here, not in every cell
+            except BadInput as exc:
+                raise self.err(line, f"plant {name!r}: {exc}") from None
         return name
 
     def plants(self, value, line: int) -> list:
@@ -464,7 +485,7 @@ class _Parser:
                     seeds = [self.integer(s, self.item_line(members, j, ml), "a member seed", 0)
                              for j, s in enumerate(members)]
                 else:
-                    count = self.integer(members, ml, "members", 1)
+                    count = self.integer(members, ml, "members", 1, MAX_CELLS)
                     first = self.integer(m.get("first", 0), m.key_lines.get("first", ml), "first", 0)
                     seeds = list(range(first, first + count))
                 if "batch" in m:
@@ -473,6 +494,8 @@ class _Parser:
                 out += [f"perturbed:{tier}:{s}" for s in seeds]
             else:
                 out.append(self.plant_name(item, il, "a plant"))
+            if len(out) > MAX_CELLS:
+                raise self.err(il, f"plants names more than {MAX_CELLS:,} plants")
         return out
 
     def batched(self, tier: str, seeds: list, batch, line: int) -> list:
@@ -511,7 +534,7 @@ class _Parser:
     def seeds(self, value, line: int, what: str = "seeds") -> list:
         if isinstance(value, dict):
             m = self.mapping(value, line, what, SEED_KEYS, required=("count",))
-            count = self.integer(m["count"], m.key_lines["count"], f"{what}.count", 1)
+            count = self.integer(m["count"], m.key_lines["count"], f"{what}.count", 1, MAX_CELLS)
             first = self.integer(m.get("first", 0), m.key_lines.get("first", line), f"{what}.first", 0)
             return list(range(first, first + count))
         items = self.seq(value, line, what)
@@ -575,7 +598,7 @@ class _Parser:
                 out.append((defined[name][0], il))
                 continue
             try:
-                controller_status(name)   # raises BadInput for a name no registry knows
+                controller_status(name)   # raises BadInput for a name no registry knows, or a damaged actor file
             except BadInput as exc:
                 raise self.err(il, str(exc)) from None
             out.append((ControllerSpec(name, name), il))
@@ -654,6 +677,9 @@ def load_suite(suite: str | Path) -> Suite:
     p = _Parser(path)
     top = p.mapping(doc, 1, "the suite", TOP_KEYS)
     name = p.name(top.get("name", path.stem), top.key_lines.get("name", 1), "name")
+    if name in (".", "..") or Path(name).name != name or "\\" in name:
+        raise p.err(top.key_lines.get("name", 1), f"name {name!r} must be a plain name, without / or .. "
+                    f"(it names the folder runs/bench/NAME)")
     description = str(top.get("description", "") or "")
     require_all = top.get("require_all", False)
     if not isinstance(require_all, bool):
@@ -717,6 +743,8 @@ def load_suite(suite: str | Path) -> Suite:
                             if cell not in seen:
                                 seen.add(cell)
                                 cells.append(cell)
+                                if len(cells) > MAX_CELLS:
+                                    raise p.err(gl, f"the suite has more than {MAX_CELLS:,} cells")
 
     unavailable = {}
     for label, (spec, cl) in controllers.items():
@@ -763,8 +791,8 @@ def load_suite(suite: str | Path) -> Suite:
             if d["metric"] not in FLOOR_METRICS:
                 raise p.err(d.key_lines["metric"], f"unknown floor metric {d['metric']!r}; accepted: {', '.join(FLOOR_METRICS)}")
             lo = d["min"]
-            if isinstance(lo, bool) or not isinstance(lo, (int, float)):
-                raise p.err(d.key_lines["min"], f"floor min must be a number, got {lo!r}")
+            if isinstance(lo, bool) or not isinstance(lo, (int, float)) or lo != lo or lo in (float("inf"), float("-inf")):
+                raise p.err(d.key_lines["min"], f"floor min must be a finite number, got {lo!r}")
             floors.append(Floor(d["controller"], d["plant"], d["scenario"], d["metric"], float(lo), f"{path}:{il}"))
 
     return Suite(name, path, description, require_all, cells, [s for s, _ in controllers.values()], lb, floors,

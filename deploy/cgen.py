@@ -645,12 +645,12 @@ def write_sources(out_dir: str | Path, files: Mapping[str, str], manifest: dict)
     """Write every generated file (each atomically) plus ``manifest.json`` into ``out_dir``.
 
     All texts are made before this is called, so a refused export writes nothing."""
-    from plants.fileio import atomic_write_text
+    from plants.fileio import atomic_write_text, make_folder
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out, "--out")
     written = []
     for name in sorted(files):
         atomic_write_text(out / name, files[name])

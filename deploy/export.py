@@ -31,6 +31,7 @@ LINEAR_ADAPT_S = 10.0
 FADE_IN_SAMPLES = 500  # the recorded exciter fades in over 0.5 s
 EXPORTABLE = SHIPPED_POLICIES + LINEAR_CONTROLLERS
 TOP_PLANT, TOP_SCENARIO = "rig", "sim1"
+MIN_STEPS, MAX_STEPS = 1000, 1_000_000  # test-vector steps: the ring wraps every 50; 1000 s at 1 kHz (~100 MB of C)
 
 # Keys that mark a stochastic policy file (a distribution head) rather than a deterministic actor.
 _STOCHASTIC_MARKERS = ("log_std", "logstd", "log_sigma", "scale_head", "std_head", "distribution", "dist")
@@ -60,7 +61,23 @@ def resolve_actor_path(controller: str) -> Path:
 def check_controller(controller: str) -> None:
     """Refuse a CONTROLLER that cannot be exported (before any slow work)."""
     if controller not in LINEAR_CONTROLLERS:
-        resolve_actor_path(controller)
+        path = resolve_actor_path(controller)
+        _refuse_stochastic(path)
+        load_actor(path)  # an unreadable or mis-shaped file
+
+
+def check_options(prefix: str, steps: int, seed: int, weights: str) -> str:
+    """Refuse bad export options (before any slow work); returns the checked prefix."""
+    prefix = cgen.check_prefix(prefix)
+    if weights not in mlp_c.WEIGHT_DTYPES:
+        raise BadInput(f"--weights {weights!r}: expected one of {', '.join(mlp_c.WEIGHT_DTYPES)}")
+    if steps < MIN_STEPS:
+        raise BadInput(f"--steps {steps}: at least {MIN_STEPS} closed-loop steps are needed (the ring wraps every 50)")
+    if steps > MAX_STEPS:
+        raise BadInput(f"--steps {steps}: at most {MAX_STEPS:,} closed-loop steps (the vectors are C source)")
+    if seed < 0:
+        raise BadInput(f"--seed must be >= 0, got {seed}")
+    return prefix
 
 
 def _refuse_stochastic(path: Path) -> None:
@@ -126,17 +143,13 @@ def export_controller(controller: str, out_dir: str | Path, *, prefix: str = "av
                       seed: int = 0, weights: str = "f32") -> dict[str, Any]:
     """Export CONTROLLER (a shipped policy name or an actor file) as C sources into ``out_dir``.
 
-    steps: closed-loop test-vector length (>= 1000; 10,000 by default). weights: the MLP kernel's weight
+    steps: closed-loop test-vector length (1000 to 1,000,000; 10,000 by default). weights: the MLP kernel's weight
     storage: ``f32`` (the default: on the reference VM binary16 is 2x slower, see deploy/README.md), ``auto``
     (binary16 iff every weight is exactly representable in it, else float32), or ``f16`` (refused with
     BadInput, naming the first inexact weight, when not exact); the linear controllers ignore it.
     Returns the manifest (dict) with the list of files written. Raises BadInput for anything that cannot
     be exported; then nothing is written."""
-    prefix = cgen.check_prefix(prefix)
-    if weights not in mlp_c.WEIGHT_DTYPES:
-        raise BadInput(f"--weights {weights!r}: expected one of {', '.join(mlp_c.WEIGHT_DTYPES)}")
-    if steps < 1000:
-        raise BadInput(f"--steps {steps}: at least 1000 closed-loop steps are needed (the ring wraps every 50)")
+    prefix = check_options(prefix, steps, seed, weights)
     if controller in LINEAR_CONTROLLERS:
         return export_linear(controller, out_dir, prefix=prefix, steps=steps, seed=seed)
     path = resolve_actor_path(controller)

@@ -10,17 +10,44 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+from plants.errors import BadInput
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
+def make_folder(path: str | os.PathLike, option: str) -> Path:
+    """Create folder ``path`` (and its parents) for ``option``; a place where no folder can be made (a
+    file in the way, a read-only or missing mount) raises ``BadInput`` naming the option and the path."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError as exc:
+        raise BadInput(f"{option} {folder}: cannot create the folder ({exc.filename} is a file)") from None
+    except OSError as exc:
+        raise BadInput(f"{option} {folder}: cannot create the folder ({_reason(exc)})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise BadInput(f"{option} {folder}: the folder is not writable")
+    return folder
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, else delete it.
 
-    ``suffix`` defaults to the target's own suffix (numpy appends ``.npz`` when it is missing).
+    ``suffix`` defaults to the target's own suffix (numpy appends ``.npz`` when it is missing). A
+    target that cannot be written (missing or read-only folder, a file in the way) raises ``BadInput``.
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix if suffix is not None else target.suffix,
-                               dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix if suffix is not None else target.suffix,
+                                   dir=target.parent)
+    except FileExistsError as exc:
+        raise BadInput(f"{target}: cannot write it ({exc.filename} is a file, not a folder)") from None
+    except OSError as exc:
+        raise BadInput(f"{target}: cannot write it ({_reason(exc)})") from None
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -28,7 +55,10 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        os.replace(tmp_path, target)
+        try:
+            os.replace(tmp_path, target)
+        except OSError as exc:
+            raise BadInput(f"{target}: cannot write it ({_reason(exc)})") from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()

@@ -22,6 +22,7 @@ keeps every held-out path NMSE below the paper's 20 % (worst 15 %) and the out-o
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -36,6 +37,8 @@ DEFAULT_METHOD = "ridge"
 LMS_MU_FRACTION = 0.2
 NLMS_MU = 0.05
 DEFAULT_EPOCHS = 3
+MAX_REGRESSOR_BYTES = 4 * 2**30
+"""Largest tapped-delay-line matrix (samples x inputs x taps float64) identify builds: refused above it."""
 
 
 @dataclass
@@ -117,6 +120,12 @@ def identify(records, taps: int = 50, method: str = DEFAULT_METHOD, mu: float | 
         raise BadInput(f"--method {method!r}: accepted {', '.join(METHODS)}")
     if taps < 1:
         raise BadInput(f"--taps must be >= 1, got {taps}")
+    if mu is not None and not (math.isfinite(mu) and mu > 0):
+        raise BadInput(f"--mu must be a finite step size > 0, got {mu}")
+    rates = sorted({float(r.fs_hz) for r in records})
+    if len(rates) > 1:
+        raise BadInput(f"records have different sampling rates ({', '.join(f'{r:g}' for r in rates)} Hz); "
+                       f"one plant needs one rate")
     weights = np.zeros((N_OUTPUTS, N_INPUTS, taps))
     err = np.full((N_OUTPUTS, N_INPUTS), np.nan)
     done = np.zeros(N_INPUTS, bool)
@@ -137,6 +146,11 @@ def identify(records, taps: int = 50, method: str = DEFAULT_METHOD, mu: float | 
         if n_est < 4 * taps or len(x_all) - n_est < 2 * taps:
             raise BadInput(f"{rec.path}: {len(x_all)} samples is too short for {taps} taps "
                            f"(need at least {int(np.ceil(6 * taps / min(split, 1 - split)))})")
+        nbytes = 8 * len(x_all) * len(driven) * taps
+        if nbytes > MAX_REGRESSOR_BYTES:
+            raise BadInput(f"{rec.path}: --taps {taps} on {len(x_all)} samples x {len(driven)} input(s) needs a "
+                           f"{nbytes / 2**30:.1f} GiB regressor matrix; at most {MAX_REGRESSOR_BYTES / 2**30:g} GiB "
+                           f"(fewer taps or a shorter record)")
         x = x_all[:, driven]
         d = rec.outputs
         if method == "ls":
@@ -147,7 +161,10 @@ def identify(records, taps: int = 50, method: str = DEFAULT_METHOD, mu: float | 
             lam = RIDGE_REL * np.trace(gram) / gram.shape[0]
             w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), phi.T @ d[:n_est]).T
         else:
-            w = _lms(x[:n_est], d[:n_est], taps, mu, epochs, normalised=(method == "nlms"))
+            with np.errstate(over="ignore", invalid="ignore"):  # divergence is refused just below
+                w = _lms(x[:n_est], d[:n_est], taps, mu, epochs, normalised=(method == "nlms"))
+        if not np.all(np.isfinite(w)):
+            raise BadInput(f"{rec.path}: the {method} update diverged (weights not finite); use a smaller --mu")
         w = w.reshape(N_OUTPUTS, len(driven), taps)
         # held-out: predict from the start (full record) and score the last part only
         y = regressors(x, taps) @ w.reshape(N_OUTPUTS, -1).T

@@ -106,6 +106,7 @@ def test_a_controller_emitting_nan_is_reported_unstable_and_drives_stay_clipped(
     (["evaluate", "none", "--seconds", "0"], "--seconds"),
     (["evaluate", "none", "--option", "mu=1"], "takes no options"),
     (["evaluate", "none", "--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["evaluate", "none", "--warmup", "nan"], "--warmup must be >= 0, got nan"),
     # a mistyped duration is refused before the runs try to allocate terabytes
     (["evaluate", "none", "--warmup", "1e9"], "must be at most 36,000 s of plant time"),
     (["evaluate", "none", "--seconds", "400", "--batch", "100"], "got 100 x 405 s"),

@@ -162,6 +162,9 @@ def test_bad_checkpoints_and_observations_are_bad_input(tmp_path):
     broken.write_bytes(out.read_bytes()[:1000])
     with pytest.raises(BadInput, match="not a readable checkpoint"):
         C.load_checkpoint(broken, "ddpg")
+    broken.write_bytes(b"")
+    with pytest.raises(BadInput, match="not a readable checkpoint"):
+        C.load_checkpoint(broken, "ddpg")
     with pytest.raises(BadInput, match="200 values"):
         C.act(C.make_actor(C.CommonConfig()), np.zeros((2, 199)))
 

@@ -33,11 +33,21 @@ def command(suite, backend, out_dir, lb_dir, rerun_dir, check, jobs, as_json):
 
     from bench import check as chk
     from bench.leaderboard import write_leaderboard
-    from bench.runner import run_suite
+    from bench.runner import check_run, run_suite
     from bench.suite import load_suite
+    from plants.fileio import make_folder
 
     s = load_suite(suite)          # refuses bad suites before anything runs
     out = Path(out_dir) if out_dir else Path("runs") / "bench" / s.name
+    check_run(s, backend, jobs)
+    # refused before the run, not after it: a missing committed leaderboard, a place that cannot be written
+    if check:
+        chk.load_results(Path(lb_dir) / s.leaderboard.results)
+    make_folder(out, "--out")
+    if not check:
+        make_folder(lb_dir, "--leaderboard")
+    if rerun_dir is not None:
+        make_folder(rerun_dir, "--rerun")
     info(f"suite {s.name} ({s.path}): {len(s.cells)} cells; out {out}")
     for label, reason in s.unavailable.items():
         info(f"unavailable: {label}: {reason}")

@@ -35,21 +35,27 @@ def command(out_dir, seconds, warmup, plots):
     sim1 on `fir` (simulation) and on `rig` (emulated experiment), print the paper-style tables and
     write figures and a summary under runs/demo/."""
     import time
-    from pathlib import Path
 
     import numpy as np
 
-    from bench.evaluate import evaluate
+    from bench.evaluate import MAX_ROW_SECONDS, evaluate
     from bench.metrics import summary
     from bench.tables import format_result, paper_reference_rows
     from plants.errors import BadInput
-    from plants.fileio import atomic_write_json, atomic_write_text
+    from plants.fileio import atomic_write_json, atomic_write_text, make_folder
     from plants.fir import SHIPPED_PLANT, load_plant_file, save_plant_file
     from plants.identify import identify_shipped
 
+    # refused here, not once per controller as "skipped"
+    if not seconds > 0:
+        raise BadInput(f"--seconds must be > 0, got {seconds}")
+    if not warmup >= 0:
+        raise BadInput(f"--warmup must be >= 0, got {warmup}")
+    if warmup + seconds > MAX_ROW_SECONDS:
+        raise BadInput(f"--warmup + --seconds must be at most {MAX_ROW_SECONDS:,.0f} s of plant time, "
+                       f"got {warmup + seconds:g} s")
     t_start = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir, "--out")
     click.echo("== 1. Identification: 5-in/4-out FIR, 50 taps, ridge least squares, from the shipped rig records")
     ident = identify_shipped("ridge")
     save_plant_file(out / "fir_plant.npz", ident.weights, 1000.0, "ridge", "made by `avcbench demo`", ident.nmse)

@@ -43,6 +43,7 @@ def command(controller, out_dir, top, results_path, prefix, steps, seed, weights
     if not controller:
         raise BadInput("missing CONTROLLER (or --top)")
     dexport.check_controller(controller)  # refuse an unknown name before any progress message
+    dexport.check_options(prefix, steps, seed, weights)
     info(f"recording {steps} closed-loop steps of {controller} and generating C sources ...")
     manifest = export_controller(controller, out_dir, prefix=prefix, steps=steps, seed=seed, weights=weights)
     if as_json:

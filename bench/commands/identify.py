@@ -13,7 +13,7 @@ from bench.cliutil import emit_json, info
               help="lms: the paper's update; nlms: normalised; ls: batch least squares; ridge: LS with a "
                    "small Tikhonov penalty (bounded out-of-band gains; see plants/identify.py).")
 @click.option("--mu", default=None, type=float, help="(N)LMS step size (default: see plants/identify.py).")
-@click.option("--epochs", default=None, type=click.IntRange(min=1), help="(N)LMS passes over the data.")
+@click.option("--epochs", default=None, type=click.IntRange(min=1, max=1000), help="(N)LMS passes over the data.")
 @click.option("--out", "out", default=None, type=click.Path(dir_okay=False), help="Write the plant file (.npz) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document (contract: identify --json).")
 def command(data, taps, method, mu, epochs, out, as_json):
@@ -24,10 +24,14 @@ def command(data, taps, method, mu, epochs, out, as_json):
     import numpy as np
 
     from plants.base import INPUT_NAMES, OUTPUT_NAMES
+    from plants.errors import BadInput
     from plants.fir import save_plant_file
     from plants.identify import DEFAULT_EPOCHS, identify, shipped_records
     from plants.measurements import load_measurement
 
+    for option, value in (("--mu", mu), ("--epochs", epochs)):
+        if value is not None and method not in ("lms", "nlms"):
+            raise BadInput(f"{option} applies to --method lms or nlms, not {method}")
     records = [load_measurement(p, min_samples=2 * taps) for p in data] if data else shipped_records()
     result = identify(records, taps=taps, method=method, mu=mu, epochs=epochs or DEFAULT_EPOCHS)
     if out:

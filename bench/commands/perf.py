@@ -5,6 +5,8 @@ import click
 
 from bench.cliutil import emit_json, info
 
+MAX_SECONDS, MAX_REPEATS = 60.0, 100  # per timed run; a figure takes up to MAX_SECONDS x MAX_REPEATS
+
 
 @click.command(name="perf")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document (the contract's keys and more).")
@@ -17,10 +19,10 @@ def command(as_json, seconds, repeats, quick, no_cli):
     from bench.perf import format_report, run_perf
     from plants.errors import BadInput
 
-    if not seconds > 0:
-        raise BadInput(f"--seconds must be > 0, got {seconds}")
-    if repeats < 1:
-        raise BadInput(f"--repeats must be >= 1, got {repeats}")
+    if not 0 < seconds <= MAX_SECONDS:
+        raise BadInput(f"--seconds must be > 0 and at most {MAX_SECONDS:g}, got {seconds}")
+    if not 1 <= repeats <= MAX_REPEATS:
+        raise BadInput(f"--repeats must be >= 1 and at most {MAX_REPEATS}, got {repeats}")
     kw = {}
     if quick:
         kw = dict(plant_batches=(1, 64), env_batches=(1,), rig_batches=(1,), per_row_batches=(64,),

@@ -13,6 +13,7 @@ from plants.diagnose import effects as fx
 from plants.diagnose.fit import Block, Fitter, Model, Record, nmse
 from plants.diagnose.tests_stats import TestResult, apply_level, run_tests
 from plants.errors import BadInput
+from plants.identify import MAX_REGRESSOR_BYTES
 from plants.measurements import Measurement
 
 ESTIMATE_FRACTION = 0.7
@@ -252,7 +253,8 @@ def diagnose(measurement: Measurement, taps: int = 50, *, baseline_prediction: n
         The contract's ``diagnose --json`` document (a dict), or the Diagnosis when ``full``.
 
     Raises:
-        BadInput: a record too short for the taps or the split (the minimum is stated).
+        BadInput: a record too short for the taps or the split (the minimum is stated), one whose
+            regressors would exceed ``MAX_REGRESSOR_BYTES``, no input that varies, or a constant output column.
     """
     m = measurement
     T, n_in = m.inputs.shape
@@ -263,6 +265,18 @@ def diagnose(measurement: Measurement, taps: int = 50, *, baseline_prediction: n
         raise BadInput(f"{m.path}: the record has {T} samples; diagnose with --taps {taps} and {n_in} input(s) "
                        f"needs at least {need} ({MIN_SAMPLES_PER_PARAMETER} estimation samples per FIR "
                        f"coefficient, {int(ESTIMATE_FRACTION * 100)} % of the record estimates)")
+    nbytes = 8 * T * int(taps)  # one input's lagged columns over the whole record
+    if nbytes > MAX_REGRESSOR_BYTES:
+        raise BadInput(f"{m.path}: --taps {taps} on {T} samples needs {nbytes / 2**30:.1f} GiB of regressor "
+                       f"columns per input; at most {MAX_REGRESSOR_BYTES / 2**30:g} GiB (fewer taps or a shorter record)")
+    # an undriven input (a single-input record of a 5-input rig) is fine, but not every input undriven;
+    # a constant output has no NMSE
+    if np.all(np.ptp(m.inputs, axis=0) == 0):
+        raise BadInput(f"{m.path}: every input column is constant: nothing to fit")
+    flat = np.flatnonzero(np.ptp(m.outputs, axis=0) == 0)
+    if flat.size:
+        raise BadInput(f"{m.path}: output column {m.output_names[flat[0]]!r} is constant "
+                       f"({m.outputs[0, flat[0]]:g}): nothing to fit")
     n_est = int(estimate_samples) if estimate_samples is not None else int(ESTIMATE_FRACTION * T)
     if not (MIN_SAMPLES_PER_PARAMETER * n_in * taps <= n_est <= T - 4 * taps):
         raise BadInput(f"{m.path}: estimation part of {n_est} samples is outside "

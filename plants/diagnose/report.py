@@ -12,7 +12,7 @@ import scipy.signal
 import scipy.stats
 
 from plants.diagnose.loop import Diagnosis
-from plants.fileio import atomic_write_bytes, atomic_write_text
+from plants.fileio import atomic_write_bytes, atomic_write_text, make_folder
 
 
 def _png(fig) -> bytes:
@@ -95,7 +95,7 @@ def write_report(diag: Diagnosis, out_dir, source: str, taps: int, command: str 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
+    out = make_folder(out_dir, "--report")
     doc = diag.doc
     names = doc["outputs"]
     lines = [f"# diagnose: {source}", ""]
