@@ -1102,12 +1102,8 @@ class StabilityShield:
         return max(loop_dominant_pole(j, w)["radius"] for j in self._jacobians() for w in self.model_weights)
 
     def inside(self) -> bool:
-        """Whether the actor's loop is inside the bound now, on every model (no step is undone)."""
-        return self._inside()
-
-    def _inside(self) -> bool:
-        """No loop pole beyond the bound on any model, by ``LoopPoleCount`` (the eigenvalues where it is
-        unresolved)."""
+        """Whether the actor's loop is inside the bound now, on every model: no loop pole beyond it, by
+        ``LoopPoleCount`` (the eigenvalues where that is unresolved). Undoes nothing."""
         for jac in self._jacobians():
             for w, counter in zip(self.model_weights, self.counters):
                 n = counter.count(jac)
@@ -1127,7 +1123,7 @@ class StabilityShield:
     def enforce(self, updates: int) -> None:
         """Check the loop now; accept the weights, or undo the step since the last accepted ones."""
         cfg = self.cfg
-        if self._inside():
+        if self.inside():
             self.last_radius = None
             self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
             return
@@ -1156,7 +1152,7 @@ class StabilityShield:
                             step[k] = step[k] - (dot / norm2) * g[k]
             with torch.no_grad():
                 self.actor.load_state_dict({k: self.safe[k] + step[k] for k in step})
-            if self._inside():
+            if self.inside():
                 self.safe = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
                 self.outcomes["tangent"] += 1
                 return
@@ -1168,7 +1164,7 @@ class StabilityShield:
             for j in range(1, 5):
                 with torch.no_grad():
                     self.actor.load_state_dict({k: self.safe[k] + step[k] * 0.5 ** j for k in step})
-                if self._inside():
+                if self.inside():
                     frac = 0.5 ** j
                     break
             with torch.no_grad():

@@ -134,14 +134,9 @@ MAX_ROW_SECONDS = 36_000.0
 """Most plant time one ``evaluate`` keeps (rows x seconds; 10 h at 1 kHz, about 6 GB for the two runs)."""
 
 
-def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "sim1", seconds: float = 30.0,
-             warmup: float = 5.0, seed: int = 0, batch: int = 1, model: str = "fir",
-             options: dict | None = None) -> Evaluation:
-    """Evaluate ``controller`` (a name or a built Controller) on ``plant`` under ``scenario``."""
-    from agents.registry import make_controller
-    from plants.registry import make_plant
-    from plants.scenarios import make_scenario
-
+def check_run_size(seconds: float, warmup: float = 0.0, batch: int = 1, seed: int = 0) -> None:
+    """Refuse (``BadInput``) a duration, batch or seed that ``evaluate`` cannot run: seconds > 0, warm-up
+    >= 0 (s), batch >= 1, seed >= 0, and at most ``MAX_ROW_SECONDS`` of plant time in all."""
     if not seconds > 0:
         raise BadInput(f"--seconds must be > 0, got {seconds}")
     if not warmup >= 0:
@@ -151,8 +146,20 @@ def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "
     if seed < 0:
         raise BadInput(f"--seed must be >= 0, got {seed}")
     if batch * (warmup + seconds) > MAX_ROW_SECONDS:
-        raise BadInput(f"--batch x (--warmup + --seconds) must be at most {MAX_ROW_SECONDS:,.0f} s of plant time "
-                       f"(both runs are kept in memory), got {batch} x {warmup + seconds:g} s")
+        what, rows = ("--warmup + --seconds", "") if batch == 1 else ("--batch x (--warmup + --seconds)", f"{batch} x ")
+        raise BadInput(f"{what} must be at most {MAX_ROW_SECONDS:,.0f} s of plant time (both runs are kept in "
+                       f"memory), got {rows}{warmup + seconds:g} s")
+
+
+def evaluate(controller: str | Controller, plant: str = "fir", scenario: str = "sim1", seconds: float = 30.0,
+             warmup: float = 5.0, seed: int = 0, batch: int = 1, model: str = "fir",
+             options: dict | None = None) -> Evaluation:
+    """Evaluate ``controller`` (a name or a built Controller) on ``plant`` under ``scenario``."""
+    from agents.registry import make_controller
+    from plants.registry import make_plant
+    from plants.scenarios import make_scenario
+
+    check_run_size(seconds, warmup, batch, seed)
     scen = make_scenario(scenario)
     plant_obj = make_plant(plant, batch_size=batch, seed=seed)
     fs = plant_obj.fs_hz

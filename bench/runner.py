@@ -533,16 +533,16 @@ def _progress(total: int, desc: str, enabled: bool):
 
 def check_run(suite: Suite, backend: str, jobs: int) -> None:
     """Refuse a backend, a worker count or a cell's plant time that ``run_suite`` cannot run (``BadInput``)."""
-    from bench.evaluate import MAX_ROW_SECONDS
+    from bench.evaluate import check_run_size
 
     if backend not in ("local", "ray"):
         raise BadInput(f"--backend must be local or ray, got {backend!r}")
     _check_jobs(backend, jobs)
     for cell in suite.cells:
-        rows, ev = (cell.batch.size if cell.batch else 1), cell.evaluation
-        if rows * (ev.warmup + ev.seconds) > MAX_ROW_SECONDS:
-            raise BadInput(f"{suite.path}: {cell.title()}: {rows} row(s) x (warmup + seconds) {ev.warmup + ev.seconds:g} s "
-                           f"is more than {MAX_ROW_SECONDS:,.0f} s of plant time in one run")
+        try:
+            check_run_size(cell.evaluation.seconds, cell.evaluation.warmup, cell.batch.size if cell.batch else 1)
+        except BadInput as exc:
+            raise BadInput(f"{suite.path}: {cell.title()}: {exc}") from None
 
 
 def run_suite(suite: Suite, out_dir: str | Path, backend: str = "local", jobs: int = 2,

@@ -207,9 +207,9 @@ def test_export_refuses_an_out_folder_below_a_file(capsys, tmp_path, a_file):
     (TINY_SUITE + "seeds: {count: 1000000000000}\n", "s.yaml:5: seeds.count must be at most 100,000"),
     ("controllers: [none]\nplants: [{perturbed: medium, members: 1000000000000}]\nscenarios: [sim1]\n",
      "members must be at most 100,000"),
-    (TINY_SUITE.replace("seconds: 0.2", "seconds: 1.0e+12"), "is more than 36,000 s of plant time in one run"),
+    (TINY_SUITE.replace("seconds: 0.2", "seconds: 1.0e+12"), "--warmup + --seconds must be at most 36,000 s of plant time"),
     ("evaluation: {seconds: 1000, warmup: 0}\ncontrollers: [none]\n"
-     "plants: [{perturbed: hard, members: 64, batch: true}]\nscenarios: [sim1]\n", "64 row(s) x (warmup + seconds) 1000 s"),
+     "plants: [{perturbed: hard, members: 64, batch: true}]\nscenarios: [sim1]\n", "got 64 x 1000 s"),
     ("name: ../../x\n" + TINY_SUITE, "s.yaml:1: name '../../x' must be a plain name"),
     (TINY_SUITE + "floors:\n  - {controller: none, plant: fir, scenario: sim1, metric: worst_peak_pct, min: .nan}\n",
      "s.yaml:6: floor min must be a finite number, got nan"),

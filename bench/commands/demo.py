@@ -38,7 +38,7 @@ def command(out_dir, seconds, warmup, plots):
 
     import numpy as np
 
-    from bench.evaluate import MAX_ROW_SECONDS, evaluate
+    from bench.evaluate import check_run_size, evaluate
     from bench.metrics import summary
     from bench.tables import format_result, paper_reference_rows
     from plants.errors import BadInput
@@ -46,14 +46,7 @@ def command(out_dir, seconds, warmup, plots):
     from plants.fir import SHIPPED_PLANT, load_plant_file, save_plant_file
     from plants.identify import identify_shipped
 
-    # refused here, not once per controller as "skipped"
-    if not seconds > 0:
-        raise BadInput(f"--seconds must be > 0, got {seconds}")
-    if not warmup >= 0:
-        raise BadInput(f"--warmup must be >= 0, got {warmup}")
-    if warmup + seconds > MAX_ROW_SECONDS:
-        raise BadInput(f"--warmup + --seconds must be at most {MAX_ROW_SECONDS:,.0f} s of plant time, "
-                       f"got {warmup + seconds:g} s")
+    check_run_size(seconds, warmup)   # refused here, not once per controller as "skipped"
     t_start = time.perf_counter()
     out = make_folder(out_dir, "--out")
     click.echo("== 1. Identification: 5-in/4-out FIR, 50 taps, ridge least squares, from the shipped rig records")
