@@ -88,18 +88,9 @@ def make_agent(cfg: PPOConfig, init_state: dict | None = None) -> dict:
     loss = ClipPPOLoss(policy, value, clip_epsilon=cfg.clip_epsilon, entropy_bonus=False,
                        critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
     # the actor's biases stay 0 unless cfg.actor_bias (as for the other agents: see CommonConfig.actor_bias)
-    last = f"mean.net.{2 * len(cfg.hidden)}."
-    if cfg.actor_trainable not in ("all", "last"):
-        from plants.errors import BadInput
-
-        raise BadInput(f"actor_trainable must be 'all' or 'last', got {cfg.actor_trainable!r}")
-    actor_p, other_p = [], []
-    for n, p in loss.named_parameters():
-        if "mean.net" in n:
-            if (cfg.actor_bias or not n.endswith("bias")) and not (cfg.actor_trainable == "last" and last not in n):
-                actor_p.append(p)
-        else:
-            other_p.append(p)          # the critic and the policy's log-std
+    named = list(loss.named_parameters())
+    actor_p = C.select_trainable([(n, p) for n, p in named if "mean.net" in n], cfg)
+    other_p = [p for n, p in named if "mean.net" not in n]       # the critic and the policy's log-std
     opt = torch.optim.Adam([{"params": other_p}, {"params": actor_p, "lr": cfg.lr_actor or cfg.lr}], lr=cfg.lr)
     return {"actor": mean, "policy": policy, "value": value, "adv": adv, "loss": loss, "opt": opt}
 

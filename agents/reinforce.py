@@ -180,12 +180,7 @@ def train(cfg: ReinforceConfig, out, resume: bool = False, progress: bool = True
     check_config(cfg)
     C.seed_everything(cfg.seed, cfg.threads)
     actor = C.make_actor(cfg)
-    params = [p for n, p in actor.named_parameters() if cfg.actor_bias or not n.endswith("bias")]
-    if cfg.actor_trainable == "last":
-        last = f"net.{2 * len(cfg.hidden)}."
-        params = [p for n, p in actor.named_parameters() if last in n and (cfg.actor_bias or not n.endswith("bias"))]
-    elif cfg.actor_trainable != "all":
-        raise BadInput(f"actor_trainable must be 'all' or 'last', got {cfg.actor_trainable!r}")
+    params = C.select_trainable(actor.named_parameters(), cfg)
     opt = torch.optim.Adam(params, lr=cfg.lr)
     modules = {"actor": actor, "opt": opt}
     steps, updates, wall_before, scale = 0, 0, 0.0, None

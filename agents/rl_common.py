@@ -483,9 +483,20 @@ def make_actor(cfg: CommonConfig, init_state: dict | None = None) -> ActorMLP:
 
 def actor_trainables(params, cfg: CommonConfig) -> list:
     """The actor parameters an optimizer should move (biases excluded unless ``cfg.actor_bias``).
-    ``params``: a loss module's TensorDictParams of the actor network."""
-    flat = params.flatten_keys()
-    keep = [(k, v) for k, v in flat.items() if cfg.actor_bias or not k.endswith("bias")]
+    ``params``: a loss module's TensorDictParams of the actor network. The rest are frozen
+    (``select_trainable``)."""
+    return select_trainable(params.flatten_keys().items(), cfg)
+
+
+def select_trainable(named, cfg: CommonConfig) -> list:
+    """Of the actor's ``named`` (name, parameter) pairs, those the RL optimizer moves: weights only
+    unless ``cfg.actor_bias``; with ``actor_trainable`` "last", the output layer's only. The others
+    are frozen (``requires_grad`` False). A parameter that takes gradients but that no optimizer
+    owns is never zeroed: its gradient would build up over every update, and a gradient-norm clip
+    over the network would spend its budget on that sum. Before session 23 it did: the actor's
+    output bias reached a summed gradient of norm ~9 against ``grad_clip`` 10."""
+    named = list(named)
+    keep = [(k, v) for k, v in named if cfg.actor_bias or not k.endswith("bias")]
     mode = getattr(cfg, "actor_trainable", "all")
     if mode == "last":
         last = f"net.{2 * len(cfg.hidden)}."
@@ -494,6 +505,10 @@ def actor_trainables(params, cfg: CommonConfig) -> list:
         raise BadInput(f"actor_trainable must be 'all' or 'last', got {mode!r}")
     if not keep:
         raise BadInput("actor_trainables: no actor parameter left to train")
+    kept = {id(v) for _, v in keep}
+    for _, v in named:
+        if id(v) not in kept:
+            v.requires_grad_(False)
     return [v for _, v in keep]
 
 

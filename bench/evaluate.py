@@ -134,19 +134,23 @@ MAX_ROW_SECONDS = 36_000.0
 """Most plant time one ``evaluate`` keeps (rows x seconds; 10 h at 1 kHz, about 6 GB for the two runs)."""
 
 
-def check_run_size(seconds: float, warmup: float = 0.0, batch: int = 1, seed: int = 0) -> None:
+def check_run_size(seconds: float, warmup: float = 0.0, batch: int = 1, seed: int = 0,
+                   names: tuple[str, str, str, str] = ("--seconds", "--warmup", "--batch", "--seed")) -> None:
     """Refuse (``BadInput``) a duration, batch or seed that ``evaluate`` cannot run: seconds > 0, warm-up
-    >= 0 (s), batch >= 1, seed >= 0, and at most ``MAX_ROW_SECONDS`` of plant time in all."""
+    >= 0 (s), batch >= 1, seed >= 0, and at most ``MAX_ROW_SECONDS`` of plant time in all. ``names``: what
+    the messages call the four (the CLI options; a suite passes its own keys)."""
+    n_sec, n_warm, n_batch, n_seed = names
     if not seconds > 0:
-        raise BadInput(f"--seconds must be > 0, got {seconds}")
+        raise BadInput(f"{n_sec} must be > 0, got {seconds}")
     if not warmup >= 0:
-        raise BadInput(f"--warmup must be >= 0, got {warmup}")
+        raise BadInput(f"{n_warm} must be >= 0, got {warmup}")
     if batch < 1:
-        raise BadInput(f"--batch must be >= 1, got {batch}")
+        raise BadInput(f"{n_batch} must be >= 1, got {batch}")
     if seed < 0:
-        raise BadInput(f"--seed must be >= 0, got {seed}")
+        raise BadInput(f"{n_seed} must be >= 0, got {seed}")
     if batch * (warmup + seconds) > MAX_ROW_SECONDS:
-        what, rows = ("--warmup + --seconds", "") if batch == 1 else ("--batch x (--warmup + --seconds)", f"{batch} x ")
+        what, rows = ((f"{n_warm} + {n_sec}", "") if batch == 1
+                      else (f"{n_batch} x ({n_warm} + {n_sec})", f"{batch} x "))
         raise BadInput(f"{what} must be at most {MAX_ROW_SECONDS:,.0f} s of plant time (both runs are kept in "
                        f"memory), got {rows}{warmup + seconds:g} s")
 

@@ -540,7 +540,8 @@ def check_run(suite: Suite, backend: str, jobs: int) -> None:
     _check_jobs(backend, jobs)
     for cell in suite.cells:
         try:
-            check_run_size(cell.evaluation.seconds, cell.evaluation.warmup, cell.batch.size if cell.batch else 1)
+            check_run_size(cell.evaluation.seconds, cell.evaluation.warmup, cell.batch.size if cell.batch else 1,
+                           names=("evaluation.seconds", "evaluation.warmup", "members per batched run", "seed"))
         except BadInput as exc:
             raise BadInput(f"{suite.path}: {cell.title()}: {exc}") from None
 

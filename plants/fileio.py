@@ -32,6 +32,30 @@ def make_folder(path: str | os.PathLike, option: str) -> Path:
     return folder
 
 
+def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -> None:
+    """Refuse, before any work, a ``path`` that cannot be written: ``BadInput`` naming ``option``.
+
+    ``folder``: ``path`` is a folder to be made (else a file). The nearest existing folder on the way
+    is probed with a temporary file, deleted at once, so nothing is left behind and a read-only or
+    pseudo file system (where the permission bits say nothing to root) is caught too."""
+    target = Path(path)
+    if folder and target.exists() and not target.is_dir():
+        raise BadInput(f"{option} {target}: exists and is not a folder")
+    if not folder and target.is_dir():
+        raise BadInput(f"{option} {target}: is a folder, not a file")
+    place = target if folder else target.parent
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    if not place.is_dir():
+        raise BadInput(f"{option} {target}: cannot write it ({place} is a file, not a folder)")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".avcbench-probe.", dir=place)
+    except OSError as exc:
+        raise BadInput(f"{option} {target}: cannot write in {place} ({_reason(exc)})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, else delete it.

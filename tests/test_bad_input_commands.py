@@ -1,4 +1,4 @@
-"""Bad input to identify, diagnose, export, bench, perf and demo: exit status 2, one line
+"""Bad input to identify, diagnose, export, bench, perf, demo, train and evaluate: exit status 2, one line
 ``avcbench: error: ...`` naming what is wrong, no traceback, nothing written; huge sizes are refused
 with their bound before anything is allocated."""
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -73,7 +74,8 @@ def write_suite(tmp_path: Path, text: str | bytes, name: str = "s.yaml") -> list
 # ---------------------------------------------------------------------------------------------- identify
 
 def test_identify_refuses_an_out_path_below_a_file(capsys, a_file):
-    refused(capsys, f"{a_file} is a file", "identify", "--out", a_file / "plant.npz")
+    refused(capsys, f"--out {a_file / 'plant.npz'}: cannot write it ({a_file} is a file", "identify",
+            "--out", a_file / "plant.npz")
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes into read-only folders")
@@ -139,11 +141,13 @@ def test_diagnose_accepts_a_record_with_an_undriven_input(tmp_path):
     data = tmp_path / "m.csv"
     np.savetxt(data, np.column_stack([t, x, 0 * x, np.convolve(x, [0.5, 0.2])[:3000]]), delimiter=",",
                header="t,x0,x1,d1", comments="", fmt="%.9g")
-    try:
-        cli_main(["diagnose", str(data), "--json"])
-        code = 0
-    except SystemExit as exc:
-        code = exc.code
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)   # its coherence is 0 where it has no power, not NaN
+        try:
+            cli_main(["diagnose", str(data), "--json"])
+            code = 0
+        except SystemExit as exc:
+            code = exc.code
     assert code in (0, None)
 
 
@@ -156,8 +160,8 @@ def test_diagnose_refuses_regressors_beyond_their_bound_before_allocating(capsys
 def test_diagnose_refuses_a_report_folder_below_a_file(capsys, tmp_path, a_file):
     x = np.random.default_rng(0).standard_normal(3000)
     data = write_csv(tmp_path / "m.csv", x, np.convolve(x, [0.5, 0.2])[:3000])
-    refused(capsys, f"--report {a_file / 'rep'}: cannot create the folder", "diagnose", data,
-            "--report", a_file / "rep", alone=False)
+    refused(capsys, f"--report {a_file / 'rep'}: cannot write it ({a_file} is a file, not a folder)", "diagnose",
+            data, "--report", a_file / "rep")
 
 
 # ---------------------------------------------------------------------------------------------- export
@@ -195,8 +199,9 @@ def test_export_refuses_an_actor_file_declaring_huge_layers_before_allocating(ca
 
 def test_export_refuses_an_out_folder_below_a_file(capsys, tmp_path, a_file):
     torch.save(actor_payload(), tmp_path / "small.pt")
-    refused(capsys, f"--out {a_file / 'out'}: cannot create the folder", "export", tmp_path / "small.pt",
-            "--steps", "1000", "--out", a_file / "out", alone=False)
+    # refused before the closed-loop recording (no progress line), not after it
+    refused(capsys, f"--out {a_file / 'out'}: cannot write it ({a_file} is a file, not a folder)", "export",
+            tmp_path / "small.pt", "--steps", "1000", "--out", a_file / "out")
 
 
 # ---------------------------------------------------------------------------------------------- bench
@@ -207,9 +212,9 @@ def test_export_refuses_an_out_folder_below_a_file(capsys, tmp_path, a_file):
     (TINY_SUITE + "seeds: {count: 1000000000000}\n", "s.yaml:5: seeds.count must be at most 100,000"),
     ("controllers: [none]\nplants: [{perturbed: medium, members: 1000000000000}]\nscenarios: [sim1]\n",
      "members must be at most 100,000"),
-    (TINY_SUITE.replace("seconds: 0.2", "seconds: 1.0e+12"), "--warmup + --seconds must be at most 36,000 s of plant time"),
+    (TINY_SUITE.replace("seconds: 0.2", "seconds: 1.0e+12"), "evaluation.warmup + evaluation.seconds must be at most 36,000 s of plant time"),
     ("evaluation: {seconds: 1000, warmup: 0}\ncontrollers: [none]\n"
-     "plants: [{perturbed: hard, members: 64, batch: true}]\nscenarios: [sim1]\n", "got 64 x 1000 s"),
+     "plants: [{perturbed: hard, members: 64, batch: true}]\nscenarios: [sim1]\n", "members per batched run x (evaluation.warmup + evaluation.seconds) must be at most 36,000 s of plant time (both runs are kept in memory), got 64 x 1000 s"),
     ("name: ../../x\n" + TINY_SUITE, "s.yaml:1: name '../../x' must be a plain name"),
     (TINY_SUITE + "floors:\n  - {controller: none, plant: fir, scenario: sim1, metric: worst_peak_pct, min: .nan}\n",
      "s.yaml:6: floor min must be a finite number, got nan"),
@@ -269,6 +274,34 @@ def test_demo_refuses_bad_durations_before_any_work(capsys, tmp_path, args, need
 
 def test_demo_refuses_an_out_folder_below_a_file(capsys, a_file):
     refused(capsys, f"--out {a_file / 'demo'}: cannot create the folder", "demo", "--out", a_file / "demo")
+
+
+# ------------------------------------------------------------------------------- train and evaluate
+
+@pytest.mark.parametrize("option", ["--out", "--rerun"])
+def test_train_refuses_an_unwritable_place_before_training(capsys, tmp_path, a_file, option):
+    """Refused before the first plant-step, not after a run of minutes: no progress line, no checkpoint."""
+    where = a_file / ("x.ckpt" if option == "--out" else "x.rrd")
+    args = ["train", "ddpg", "--steps", "500", "--quiet", "--out", tmp_path / "run.ckpt", option, where]
+    refused(capsys, f"{option} {where}: cannot write it ({a_file} is a file, not a folder)", *args)
+    assert list(tmp_path.iterdir()) == [a_file]
+
+
+@pytest.mark.parametrize("option, name", [("--plot", "figs"), ("--rerun", "x.rrd")])
+def test_evaluate_refuses_an_unwritable_place_before_the_run(capsys, a_file, option, name):
+    refused(capsys, f"{option} {a_file / name}: cannot write it", "evaluate", "none", "--seconds", "0.5",
+            option, a_file / name)
+
+
+def test_the_writability_probe_leaves_nothing_behind(tmp_path):
+    from plants.errors import BadInput
+    from plants.fileio import check_writable
+
+    check_writable(tmp_path / "new" / "deeper", "--out", folder=True)
+    check_writable(tmp_path / "new" / "plant.npz", "--out")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(BadInput, match="is a folder, not a file"):
+        check_writable(tmp_path, "--out")
 
 
 # ---------------------------------------------------------------------------------------------- end to end

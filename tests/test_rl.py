@@ -547,6 +547,53 @@ def test_ddpg_actor_every_holds_the_actor_between_its_steps(tmp_path):
         _train("ddpg", tmp_path, actor_every=0)
 
 
+@pytest.mark.parametrize("agent", ["ddpg", "td3", "sac", "ppo"])
+@pytest.mark.parametrize("over", [{}, {"actor_trainable": "last"}, {"actor_bias": True}])
+def test_every_parameter_that_takes_a_gradient_is_one_an_optimizer_moves(agent, over):
+    """No optimizer zeroes the gradient of a parameter it does not own, so such a gradient would sum
+    over every update and a gradient-norm clip would spend its budget on it (the actor's frozen
+    biases did, before session 23). The frozen parameters take none."""
+    import importlib
+
+    mod_name, cls = AGENT_CONFIGS[agent]
+    mod = importlib.import_module(mod_name)
+    parts = mod.make_agent(getattr(mod, cls)(threads=1, **over))
+    owned = {id(p) for k, o in parts.items() if k.startswith("opt") for g in o.param_groups for p in g["params"]}
+    taking = [n for n, p in parts["loss"].named_parameters() if p.requires_grad and id(p) not in owned]
+    assert taking == []
+    actor_weights = [n for n, p in parts["actor"].named_parameters() if id(p) in owned]
+    expect = 4 if not over else (1 if "actor_trainable" in over else 8)   # 4 layers: weights (and biases)
+    assert len(actor_weights) == expect, actor_weights
+
+
+def test_the_actors_clip_measures_only_the_gradient_of_what_trains():
+    """Two DDPG actor updates: the second clip's norm is that update's gradient of the trained weights
+    alone, not a sum carried over from the first in the untrained biases."""
+    from tensordict import TensorDict
+
+    from agents import ddpg
+
+    torch.manual_seed(0)
+    parts = ddpg.make_agent(ddpg.DDPGConfig(threads=1))
+    actor, loss = parts["actor"], parts["loss"]
+    g = torch.Generator().manual_seed(1)
+
+    def batch():
+        return TensorDict({"observation": 0.1 * torch.randn(64, 200, generator=g),
+                           "action": 0.1 * torch.randn(64, 4, generator=g),
+                           ("next", "observation"): 0.1 * torch.randn(64, 200, generator=g),
+                           ("next", "reward"): torch.randn(64, 1, generator=g),
+                           ("next", "done"): torch.zeros(64, 1, dtype=torch.bool),
+                           ("next", "terminated"): torch.zeros(64, 1, dtype=torch.bool)}, [64])
+
+    for _ in range(2):
+        parts["opt_actor"].zero_grad()
+        loss(batch())["loss_actor"].backward()
+        fresh = torch.sqrt(sum(p.grad.pow(2).sum() for p in parts["opt_actor"].param_groups[0]["params"]))
+        total = torch.nn.utils.clip_grad_norm_(actor.parameters(), 1e9)
+        assert float(total) == pytest.approx(float(fresh), rel=1e-6)
+
+
 AGENT_CONFIGS = {"ddpg": ("agents.ddpg", "DDPGConfig"), "td3": ("agents.td3", "TD3Config"),
                  "sac": ("agents.sac", "SACConfig"), "ppo": ("agents.ppo", "PPOConfig"),
                  "reinforce": ("agents.reinforce", "ReinforceConfig")}

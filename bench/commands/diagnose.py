@@ -37,8 +37,11 @@ def _names(value: str | None, option: str) -> list[str] | None:
 def command(data, inputs, outputs, fs_hz, taps, as_json, report_dir):
     """Find what a linear FIR model leaves unexplained in DATA, and add it."""
     from plants.diagnose import diagnose
+    from plants.fileio import check_writable
     from plants.measurements import load_measurement
 
+    if report_dir is not None:
+        check_writable(report_dir, "--report", folder=True)
     m = load_measurement(data, inputs=_names(inputs, "--inputs"), outputs=_names(outputs, "--outputs"),
                          fs_hz=fs_hz)
     info(f"diagnose: {data}: {m.samples} samples at {m.fs_hz:g} Hz, inputs {', '.join(m.input_names)}, "

@@ -43,7 +43,12 @@ def command(controller, plant, scenario, seconds, warmup, seed, batch, model, op
     """Run CONTROLLER in closed loop with a plant under a scenario; print the paper's scores."""
     from bench.evaluate import evaluate
     from bench.tables import format_result
+    from plants.fileio import check_writable
 
+    if plot_dir:
+        check_writable(plot_dir, "--plot", folder=True)
+    if rerun_file:
+        check_writable(rerun_file, "--rerun")
     ev = evaluate(controller, plant=plant, scenario=scenario, seconds=seconds, warmup=warmup, seed=seed,
                   batch=batch, model=model, options=parse_options(options))
     if plot_dir:

@@ -33,6 +33,7 @@ def command(controller, out_dir, top, results_path, prefix, steps, seed, weights
 
     from deploy import export as dexport
     from deploy.export import export_controller, top_controller
+    from plants.fileio import check_writable
 
     torch.set_num_threads(1)
     if top and controller:
@@ -44,6 +45,7 @@ def command(controller, out_dir, top, results_path, prefix, steps, seed, weights
         raise BadInput("missing CONTROLLER (or --top)")
     dexport.check_controller(controller)  # refuse an unknown name before any progress message
     dexport.check_options(prefix, steps, seed, weights)
+    check_writable(out_dir, "--out", folder=True)  # before the recording, not after it
     info(f"recording {steps} closed-loop steps of {controller} and generating C sources ...")
     manifest = export_controller(controller, out_dir, prefix=prefix, steps=steps, seed=seed, weights=weights)
     if as_json:

@@ -32,6 +32,10 @@ def command(data, taps, method, mu, epochs, out, as_json):
     for option, value in (("--mu", mu), ("--epochs", epochs)):
         if value is not None and method not in ("lms", "nlms"):
             raise BadInput(f"{option} applies to --method lms or nlms, not {method}")
+    if out:
+        from plants.fileio import check_writable
+
+        check_writable(out, "--out")
     records = [load_measurement(p, min_samples=2 * taps) for p in data] if data else shipped_records()
     result = identify(records, taps=taps, method=method, mu=mu, epochs=epochs or DEFAULT_EPOCHS)
     if out:

@@ -107,6 +107,11 @@ def command(agent, plant, steps, seed, out, resume, sets, max_minutes, rerun_fil
     else:
         cfg = cls(**kw)
     mod.check_config(cfg)   # a bad setting is refused here, before the run is announced
+    from plants.fileio import check_writable
+
+    check_writable(out, "--out")   # the checkpoint, actor file and curve go beside it: refused before training
+    if rerun_file:
+        check_writable(rerun_file, "--rerun")
     info(f"training {agent} on {plant}, seed {seed} -> {out}")
     result = mod.train(cfg, out, resume=resume, progress=not quiet, rerun=rerun_file)
     info(f"wrote {result['checkpoint']}, {result['actor_file']} ({result['wall_s']:.0f} s, "

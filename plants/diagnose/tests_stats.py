@@ -180,8 +180,11 @@ def coherence_test(r: np.ndarray, u: np.ndarray, fs_hz: float, out: int, inp: in
     n = r.shape[0]
     nper = int(min(1024, 2 ** int(np.floor(np.log2(max(32, n // 16))))))
     k_seg = max(2, n // nper)
-    f, c = scipy.signal.coherence(r, u, fs_hz, window="hann", nperseg=nper, noverlap=0)
-    c = c[1:-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f, c = scipy.signal.coherence(r, u, fs_hz, window="hann", nperseg=nper, noverlap=0)
+    # an input with no power in a bin (an undriven input: the rig's single-input records) has no
+    # coherence to measure there: 0, not NaN
+    c = np.nan_to_num(c[1:-1], nan=0.0)
     f = f[1:-1]
     k = int(np.argmax(c))
     nb = c.shape[0]
