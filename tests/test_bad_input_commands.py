@@ -131,7 +131,7 @@ def test_diagnose_refuses_a_constant_column(capsys, tmp_path, which, needle):
     x = np.random.default_rng(0).standard_normal(3000)
     d = np.convolve(x, [0.5, 0.2])[:3000]
     data = write_csv(tmp_path / "m.csv", 0 * x if which == "x" else x, 0 * d if which == "d" else d)
-    refused(capsys, needle, "diagnose", data, alone=False)
+    refused(capsys, needle, "diagnose", data)
 
 
 def test_diagnose_accepts_a_record_with_an_undriven_input(tmp_path):
@@ -154,7 +154,7 @@ def test_diagnose_accepts_a_record_with_an_undriven_input(tmp_path):
 def test_diagnose_refuses_regressors_beyond_their_bound_before_allocating(capsys, tmp_path):
     rec = long_record(tmp_path / "long.npz")
     refused(capsys, "--taps 600 on 1000000 samples needs 4.5 GiB of regressor columns per input; at most 4 GiB",
-            "diagnose", rec, "--taps", "600", alone=False)
+            "diagnose", rec, "--taps", "600")
 
 
 def test_diagnose_refuses_a_report_folder_below_a_file(capsys, tmp_path, a_file):

@@ -44,9 +44,17 @@ def command(data, inputs, outputs, fs_hz, taps, as_json, report_dir):
         check_writable(report_dir, "--report", folder=True)
     m = load_measurement(data, inputs=_names(inputs, "--inputs"), outputs=_names(outputs, "--outputs"),
                          fs_hz=fs_hz)
-    info(f"diagnose: {data}: {m.samples} samples at {m.fs_hz:g} Hz, inputs {', '.join(m.input_names)}, "
-         f"outputs {', '.join(m.output_names)}")
-    diag = diagnose(m, taps=taps, progress=info, full=True)
+    header = [f"diagnose: {data}: {m.samples} samples at {m.fs_hz:g} Hz, inputs {', '.join(m.input_names)}, "
+              f"outputs {', '.join(m.output_names)}"]
+
+    def progress(line: str) -> None:
+        # the header waits for the first line of the fit, so a record that diagnose refuses
+        # gets the one error line and nothing before it
+        while header:
+            info(header.pop())
+        info(line)
+
+    diag = diagnose(m, taps=taps, progress=progress, full=True)
     doc = diag.doc
     if report_dir is not None:
         from plants.diagnose.report import write_report
