@@ -54,7 +54,7 @@ def test_ci_suite_covers_every_contract_controller_on_fir_rig_the_perturbed_tier
 
 
 @pytest.mark.parametrize("name", ["full", "robustness", "sim2real", "sim2real-rl", "dr", "pure-rl", "pure-ddpg",
-                                  "reinforce"])
+                                  "reinforce", "pure-td3-sac"])
 def test_the_other_shipped_suites_parse(name):
     s = load_suite(name)
     assert s.cells and s.name == name
@@ -270,6 +270,22 @@ def test_shipped_pure_ddpg_arms_are_their_parents_recipe_with_the_named_changes(
     assert arms["ddpg-crn-g99-aos1-b256-r9998@fir"] == {**parent, "batch_size": 256, "loop_radius_max": 0.9998}
     assert {k: v for k, v in parent.items() if k not in ("gamma", "actor_obs_scale")} == \
         {k: v for k, v in arms["ddpg-crn@fir"].items() if k != "gamma"}
+
+
+def test_td3_and_sac_train_the_best_pure_ddpg_recipe_with_the_same_budget():
+    """Side by side means one recipe: the pure-td3-sac arms are pure-ddpg's best arm, agent swapped;
+    SAC, which explores by its own policy, without the drive-noise settings only."""
+    best = next(c for c in load_suite("pure-ddpg").controllers if c.label == "ddpg-crn-g99-aos1-b256-r9998@fir")
+    arms = {c.label.split("-")[0]: c for c in load_suite("pure-td3-sac").controllers if c.train}
+    assert set(arms) == {"ddpg", "td3", "sac"}
+    for agent, arm in arms.items():
+        assert arm.train.agent == agent and arm.train.plant == best.train.plant
+        assert arm.train.steps == best.train.steps and arm.train_seeds == best.train_seeds
+    assert arms["ddpg"].train.settings == best.train.settings     # the same cache key as pure-ddpg's arm
+    assert arms["td3"].train.settings == best.train.settings
+    explore = {k for k in best.train.settings if k.startswith("explore_")}
+    assert explore == {"explore_white_v", "explore_sigma_init_v", "explore_sigma_end_v"}
+    assert arms["sac"].train.settings == {k: v for k, v in best.train.settings.items() if k not in explore}
 
 
 def test_a_merge_of_a_non_mapping_and_a_duplicate_beside_a_merge_are_refused(tmp_path):
