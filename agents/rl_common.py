@@ -1440,10 +1440,27 @@ def load_checkpoint(path: str | Path, agent: str | None = None) -> dict:
     return payload
 
 
-def actor_file_for(ckpt: str | Path) -> Path:
-    """The actor file written beside a checkpoint: ``X.ckpt`` -> ``X.pt`` (``X.pt`` -> ``X.actor.pt``)."""
+def run_stem(ckpt: str | Path) -> Path:
+    """The name a run's side files are built on: ``X.ckpt`` or ``X.pt`` -> ``X``; any other name whole.
+    A dot inside a name (``ddpg-g0.99-s0``) is part of it: ``Path.with_suffix`` would take ``.99-s0``
+    for a suffix, and two runs named ``ddpg-g0.99-s0`` and ``ddpg-g0.999-s0`` would write one curve."""
     ckpt = Path(ckpt)
-    return ckpt.with_suffix(".actor.pt") if ckpt.suffix == ".pt" else ckpt.with_suffix(".pt")
+    return ckpt.with_suffix("") if ckpt.suffix in (".ckpt", ".pt") else ckpt
+
+
+def actor_file_for(ckpt: str | Path) -> Path:
+    """The actor file written beside a checkpoint: ``X.ckpt`` -> ``X.pt`` (``X.pt`` -> ``X.actor.pt``;
+    any other name gets ``.pt`` appended)."""
+    ckpt = Path(ckpt)
+    if ckpt.suffix == ".pt":
+        return ckpt.with_name(f"{run_stem(ckpt).name}.actor.pt")
+    return ckpt.with_name(f"{run_stem(ckpt).name}.pt")
+
+
+def curve_files_for(ckpt: str | Path) -> tuple[Path, Path]:
+    """The learning curve written beside a checkpoint: ``X.ckpt`` -> ``X.curve.csv``, ``X.curve.png``."""
+    stem = run_stem(ckpt)
+    return stem.with_name(f"{stem.name}.curve.csv"), stem.with_name(f"{stem.name}.curve.png")
 
 
 # -- learning curve -----------------------------------------------------------------------------
@@ -1460,16 +1477,16 @@ class Curve:
     def add(self, **row) -> None:
         self.rows.append({k: row.get(k, "") for k in CURVE_FIELDS})
 
-    def write(self, stem: str | Path) -> tuple[Path, Path]:
+    def write(self, ckpt: str | Path) -> tuple[Path, Path]:
+        """Write the curve beside the checkpoint ``ckpt`` (``curve_files_for``)."""
         from plants.fileio import atomic_path, atomic_write_text
 
-        stem = Path(stem)
         sio = io.StringIO()
         w = csv.DictWriter(sio, fieldnames=CURVE_FIELDS)
         w.writeheader()
         for r in self.rows:
             w.writerow(r)
-        csv_path, png_path = stem.with_suffix(".curve.csv"), stem.with_suffix(".curve.png")
+        csv_path, png_path = curve_files_for(ckpt)
         atomic_write_text(csv_path, sio.getvalue())
         import matplotlib
 
@@ -1686,7 +1703,7 @@ def run_off_policy(agent: str, cfg, parts: dict, update: Callable[[Any], dict], 
                           time_to_threshold=time_to_threshold, time_to_tables=time_to_tables(evals, curve.rows),
                           **parts.get("provenance", {}))
         save_actor(actor_file_for(out), shipped, agent, prov)
-        curve.write(out.with_suffix(""))
+        curve.write(out)
         return prov
 
     if getattr(cfg, "loop_linearise_at", "zero") != "zero":
@@ -1948,7 +1965,7 @@ def write_run(out: str | Path, agent: str, cfg, modules: dict, extra: dict, acto
                       time_to_threshold=time_to_threshold,
                       time_to_tables=time_to_tables(extra.get("evals", []), curve.rows), **more)
     save_actor(actor_file_for(out), shipped, agent, prov)
-    curve.write(Path(out).with_suffix(""))
+    curve.write(out)
     return prov
 
 

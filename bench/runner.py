@@ -358,7 +358,7 @@ def train_job(job: dict) -> dict:
     """Retrain one policy with ``avcbench train`` (the contract's command). ``job['out']`` receives the
     actor file the cells load; the training checkpoint and the learning curve land beside it
     (``.ckpt``, ``.curve.csv``/``.png``). Nothing appears under those names unless training finished."""
-    from agents.rl_common import actor_file_for
+    from agents.rl_common import actor_file_for, curve_files_for
 
     _limit_threads()
     t0 = time.perf_counter()
@@ -371,15 +371,15 @@ def train_job(job: dict) -> dict:
             for key, val in sorted(t.get("set", {}).items()):
                 cmd += ["--set", f"{key}={val if isinstance(val, str) else json.dumps(val)}"]
             # where ``avcbench train --out tmp`` puts the actor file and the curve (rl_common.Curve.write)
-            side = [actor_file_for(tmp)] + [tmp.with_suffix("").with_suffix(ext) for ext in (".curve.csv", ".curve.png")]
+            side = [actor_file_for(tmp), *curve_files_for(tmp)]
             try:
                 proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
                 if proc.returncode != 0:
                     tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
                     raise RuntimeError(f"`{' '.join(cmd[2:])}` exited {proc.returncode}: {tail[0]}")
-                for ext, src in zip((".curve.csv", ".curve.png"), side[1:]):
+                for src, dst in zip(side[1:], curve_files_for(out)):
                     if src.exists():
-                        os.replace(src, out.with_suffix(ext))
+                        os.replace(src, dst)
                 os.replace(side[0], out)      # the actor file last: its presence means "trained"
             finally:
                 for f in side:

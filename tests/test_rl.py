@@ -65,6 +65,23 @@ def test_a_seeded_run_is_repeatable(tmp_path):
     assert actor_hash(a) == actor_hash(b)
 
 
+def test_a_run_named_with_a_dot_keeps_its_whole_name_for_its_actor_file_and_curve(tmp_path):
+    """``--out runs/ddpg-g0.99-s0.ckpt`` and ``--out runs/ddpg-g0.999-s0.ckpt`` used to write one learning
+    curve, ``runs/ddpg-g0.curve.csv``: ``Path.with_suffix`` took ``.99-s0`` for the name's suffix."""
+    from agents import ddpg
+
+    a, b = tmp_path / "d-g0.99-s0.ckpt", tmp_path / "d-g0.999-s0.ckpt"
+    assert C.curve_files_for(a) == (tmp_path / "d-g0.99-s0.curve.csv", tmp_path / "d-g0.99-s0.curve.png")
+    assert C.curve_files_for(b)[0] == tmp_path / "d-g0.999-s0.curve.csv"
+    assert C.actor_file_for(a) == tmp_path / "d-g0.99-s0.pt"
+    assert C.actor_file_for(tmp_path / "d.pt") == tmp_path / "d.actor.pt"
+    assert C.actor_file_for(tmp_path / "d-g0.99") == tmp_path / "d-g0.99.pt"   # appended, not replacing .99
+    for out in (a, b):
+        ddpg.train(ddpg.DDPGConfig(**{**TINY, **OFF, "total_steps": 240}), out, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        f"d-g0.{x}-s0.{ext}" for x in ("99", "999") for ext in ("ckpt", "pt", "curve.csv", "curve.png"))
+
+
 @pytest.mark.parametrize("agent", ["ddpg", "ppo"])
 def test_periodic_checkpoints_do_not_change_the_training(agent, tmp_path):
     """The run is a function of its seed, not of the wall clock: writing the checkpoint and the actor

@@ -2,8 +2,8 @@
 [--rerun FILE] [--json]
 
 Trains ddpg, td3, sac, ppo or reinforce (agents/NAME.py) on a plant. Writes the training checkpoint CKPT (config,
-networks, optimizers, counters), the actor file beside it (CKPT with suffix .pt: what
-``avcbench evaluate PATH`` runs) and the learning curve (.curve.csv, .curve.png). Progress bar on
+networks, optimizers, counters), the actor file beside it (X.pt for CKPT X.ckpt: what
+``avcbench evaluate PATH`` runs) and the learning curve (X.curve.csv, X.curve.png). Progress bar on
 stderr. Checkpoints are written atomically: Ctrl-C leaves the last complete one. ``--resume`` continues
 CKPT under its own config (only --steps and --max-minutes may change; another --set, --plant or --seed is
 refused). With ``loop_radius_max`` set, the summary's ``shield`` counts this run's steps across the bound
