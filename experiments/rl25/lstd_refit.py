@@ -14,7 +14,8 @@ of the online and the target critic is replaced by the LSTD-Q solution
     phi_t = features(obs_t, a_t, past_t),  phi'_t = features(obs_{t+n}, mu(obs_{t+n}), past_{t+n})
 
 with the run's gamma, n_step, scaled (leave-one-out) reward and the online critic's hidden layers;
-lam = RIDGE x mean diagonal of Phi^T Phi. The hidden layers keep training by SGD as before.
+lam = RIDGE x mean diagonal of Phi^T Phi. The hidden layers keep training by SGD as before; with
+LSTD_FREEZE=1 the head is LSTD's alone after the first refit (SGD no longer moves it).
 
     LSTD_EVERY=25000 LSTD_SAMPLES=65536 LSTD_RIDGE=1e-4 \
       .venv/bin/python experiments/rl25/lstd_refit.py train ddpg --plant fir ... (avcbench train's arguments)
@@ -32,6 +33,7 @@ EVERY = int(float(os.environ.get("LSTD_EVERY", "25000")))
 SAMPLES = int(float(os.environ.get("LSTD_SAMPLES", "65536")))
 RIDGE = float(os.environ.get("LSTD_RIDGE", "1e-4"))
 START = int(float(os.environ.get("LSTD_START", "0")))   # first refit at or after this many plant-steps
+FREEZE = os.environ.get("LSTD_FREEZE", "0") == "1"      # after the first refit, SGD no longer moves the head
 STATE: dict = {}
 
 
@@ -89,6 +91,11 @@ def refit(steps: int) -> None:
             p = fl[k]
             p.data.copy_(w[i:i + p.numel()].reshape(p.shape).to(p.dtype))
             i += p.numel()
+    if FREEZE:   # a frozen parameter takes no gradient, and Adam skips it
+        for params in (loss.value_network_params,):
+            fl, ks = head_keys(params)
+            for k in ks:
+                fl[k].requires_grad_(False)
     STATE["refits"] += 1
     print(f"[lstd] {steps} plant-steps: refit {STATE['refits']} on {b} x {t_fit} samples, TD residual / var(G) "
           f"{res_old:.3f} -> {res_new:.3f}, |w| {w_old.norm():.3g} -> {w.norm():.3g} "
@@ -146,6 +153,6 @@ ddpg.make_agent = make_agent
 if __name__ == "__main__":
     from bench.cli import main
 
-    print(f"[lstd] head refit every {EVERY} plant-steps on the last {SAMPLES} transitions, ridge {RIDGE:g}",
-          file=sys.stderr)
+    print(f"[lstd] head refit every {EVERY} plant-steps on the last {SAMPLES} transitions, ridge {RIDGE:g}"
+          + (", head frozen between refits" if FREEZE else ""), file=sys.stderr)
     main(sys.argv[1:])
