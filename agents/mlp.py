@@ -61,6 +61,10 @@ class ActorMLP(nn.Module):
                            f"got shape {tuple(obs.shape)}")
         return torch.tanh(self.net(obs * self.obs_scale)) * self.action_scale_v
 
+    def frozen_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(bias, weight.t()) of each Linear layer, detached views of the live weights (no autograd)."""
+        return [(m.bias.detach(), m.weight.detach().t()) for m in self.net if isinstance(m, nn.Linear)]
+
 
 def save_actor(path: str | Path, actor: ActorMLP, agent: str, provenance: dict[str, Any]) -> None:
     """Write an actor file atomically (see the module docstring for the format)."""
@@ -150,6 +154,18 @@ class ActorController(Controller):
 
             self._observer = DisturbanceObserver(design_model_weights(actor.observe_model), 1)
         self._last_u = np.zeros((1, N_ACTUATORS))
+        # the actor's own torch calls without module dispatch or autograd (nn.Linear on a 2-D input is
+        # addmm(bias, x, weight.t())): the same floats as actor(obs), at ~1/3 of the time per 1 kHz step
+        self._layers = actor.frozen_layers()
+
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """actor(obs), bit for bit: (B, 200) float32 V -> (B, 4) float64 V. The two scalings are float32
+        products in numpy, as torch makes them (a float32 tensor times a Python float is a float32 product);
+        the layers are the actor's own torch kernels, tanh in place on each addmm's output."""
+        h = torch.from_numpy(obs * np.float32(self.actor.obs_scale))
+        for bias, weight_t in self._layers:
+            h = torch.addmm(bias, h, weight_t).tanh_()      # the last layer too: forward ends in tanh
+        return (h.numpy() * np.float32(self.actor.action_scale_v)).astype(np.float64)
 
     def reset(self, batch_size: int) -> None:
         self._hist = np.zeros((batch_size, HISTORY, N_SENSORS))
@@ -172,7 +188,7 @@ class ActorController(Controller):
         self._hist[:, 0] = sensors_v
         if self._observer is not None:
             self._observer.push(sensors_v, self._last_u)   # y(n-1) answered u(n-1)
-        with torch.no_grad():
-            act = self.actor(torch.from_numpy(self.observation()))
-        self._last_u = np.clip(act.numpy().astype(np.float64), -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
-        return act.numpy().astype(np.float64)
+        u = self._act(self.observation())
+        if self._observer is not None:
+            self._last_u = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
+        return u

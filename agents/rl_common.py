@@ -1473,12 +1473,14 @@ class Curve:
 
     def __init__(self, rows: list | None = None):
         self.rows: list[dict] = list(rows or [])
+        self._drawn: tuple | None = None      # (png path, rows drawn): what the last PNG shows
 
     def add(self, **row) -> None:
         self.rows.append({k: row.get(k, "") for k in CURVE_FIELDS})
 
     def write(self, ckpt: str | Path) -> tuple[Path, Path]:
-        """Write the curve beside the checkpoint ``ckpt`` (``curve_files_for``)."""
+        """Write the curve beside the checkpoint ``ckpt`` (``curve_files_for``). The PNG is redrawn only
+        when it would change (new rows, another path, or the file gone): drawing it costs ~0.4-0.7 s."""
         from plants.fileio import atomic_path, atomic_write_text
 
         sio = io.StringIO()
@@ -1488,6 +1490,8 @@ class Curve:
             w.writerow(r)
         csv_path, png_path = curve_files_for(ckpt)
         atomic_write_text(csv_path, sio.getvalue())
+        if self._drawn == (png_path, len(self.rows)) and png_path.is_file():
+            return csv_path, png_path
         import matplotlib
 
         matplotlib.use("Agg")
@@ -1522,6 +1526,7 @@ class Curve:
         with atomic_path(png_path) as tmp:
             fig.savefig(tmp, dpi=110)
         plt.close(fig)
+        self._drawn = (png_path, len(self.rows))
         return csv_path, png_path
 
 

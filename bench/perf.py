@@ -24,7 +24,9 @@ building and stepping B = 8192 plants), ``evaluate_none_s`` (``bench.evaluate.ev
 ``controller_timing`` (each classical controller, 30 s of 1 kHz for B = 64 ``fir`` plants under ``sim1``:
 the closed-loop run alone and the whole evaluation; see ``controller_timing``), and ``loop_check``
 (one stability check of a shipped policy's loop on ``fir`` and ``fir-broadband``: the loop matrix's
-eigenvalues against the shield's pole count; see ``loop_check_timing``).
+eigenvalues against the shield's pole count; see ``loop_check_timing``), and ``actor_step`` (a shipped
+policy in the 1 kHz loop: ``ActorController.step`` against the network's module forward alone, per
+batch size; see ``actor_step_timing``).
 """
 from __future__ import annotations
 
@@ -321,6 +323,43 @@ def controller_timing(names=CONTROLLER_TIMING, batch: int = 64, seconds: float =
                                                                   f"median of {repeats}"}
 
 
+def actor_step_timing(policy: str = "ddpg", batches=(1, 16), steps: int = 2000, repeats: int = 3) -> dict:
+    """Microseconds per 1 kHz step of a shipped policy in the loop, medians of ``repeats`` runs of
+    ``steps`` steps: ``controller_us`` (``ActorController.step``: the history, the network, the drives)
+    beside ``forward_us`` (``actor(obs)`` under ``torch.no_grad``, the network alone through its modules,
+    the path evaluation took before session 26), per batch size. ``identical``: the controller's drives
+    equal the forward's, bit for bit, at every timed step's last observation."""
+    import torch
+
+    from agents.mlp import ActorController, load_actor
+    from agents.registry import policy_path
+
+    actor, _ = load_actor(policy_path(policy))
+    out = {}
+    rng = np.random.default_rng(0)
+    for b in batches:
+        ctl = ActorController(actor, policy)
+        ctl.reset(b)
+        y = rng.normal(0, 0.05, (steps, b, 4))
+        ctl_us, fwd_us, same = [], [], True
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for k in range(steps):
+                u = ctl.step(y[k])
+            ctl_us.append((time.perf_counter() - t0) / steps * 1e6)
+            obs = torch.from_numpy(ctl.observation())
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    want = actor(obs)
+                fwd_us.append((time.perf_counter() - t0) / steps * 1e6)
+            same = same and np.array_equal(u, want.numpy().astype(np.float64))
+        out[str(b)] = {"controller_us": float(np.median(ctl_us)), "forward_us": float(np.median(fwd_us)),
+                       "identical": bool(same)}
+    return {"actor_step": out, "actor_step_setup": f"shipped {policy}, {steps} steps, median of {repeats}, "
+                                                    f"{torch.get_num_threads()} torch thread(s)"}
+
+
 LOOP_CHECK_MODELS = ("fir", "fir-broadband")
 
 
@@ -372,7 +411,7 @@ def machine() -> dict:
 def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=RIG_BATCHES,
              per_row_batches=PER_ROW_BATCHES, memory_batch: int = 8192, seconds: float = 0.3, repeats: int = 3,
              identify_seconds: float = 60.0, evaluate: bool = True, cli: bool = True, controllers=CONTROLLER_TIMING,
-             loop_models=LOOP_CHECK_MODELS, progress=None) -> dict:
+             loop_models=LOOP_CHECK_MODELS, actor_batches=(1, 16), progress=None) -> dict:
     """All figures as one JSON-ready dict (see the module docstring). ``progress(msg)`` reports stages."""
     say = progress or (lambda msg: None)
     report: dict = {"machine": machine(), "seconds_per_repeat": seconds, "repeats": repeats,
@@ -424,6 +463,9 @@ def run_perf(plant_batches=PLANT_BATCHES, env_batches=ENV_BATCHES, rig_batches=R
     if controllers:
         say("controllers, 30 s at B = 64")
         report.update(controller_timing(controllers, repeats=max(1, min(repeats, 3))))
+    if actor_batches:
+        say("a shipped policy in the loop: controller step against the module forward")
+        report.update(actor_step_timing(batches=actor_batches, repeats=max(1, min(repeats, 3))))
     if loop_models:
         say("loop stability check: eigenvalues and pole count")
         report.update(loop_check_timing(loop_models, repeats=max(1, min(repeats, 3))))
@@ -469,6 +511,11 @@ def format_report(rep: dict) -> str:
         lines.append(f"controllers ({rep['controller_timing_setup']}): closed loop | whole evaluate")
         for name, v in rep["controller_timing"].items():
             lines.append(f"  {name:>9}: {v['closed_loop_s']:6.2f} s | {v['evaluate_s']:6.2f} s")
+    if "actor_step" in rep:
+        lines.append(f"policy in the loop ({rep['actor_step_setup']}): controller step | module forward alone")
+        for b, v in rep["actor_step"].items():
+            lines.append(f"  B={b:>4}: {v['controller_us']:6.1f} us | {v['forward_us']:6.1f} us"
+                         f"{'' if v['identical'] else '  DRIVES DIFFER'}")
     if "loop_check" in rep:
         lines.append(f"loop stability check ({rep['loop_check_setup']}): eigenvalues | pole count")
         for name, v in rep["loop_check"].items():

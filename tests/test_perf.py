@@ -17,7 +17,12 @@ def test_run_perf_reports_the_contract_keys_with_positive_rates():
     from bench.perf import format_report, run_perf
 
     rep = run_perf(plant_batches=(1, 64), env_batches=(1,), rig_batches=(2,), per_row_batches=(8,), memory_batch=16,
-                   seconds=0.02, repeats=1, identify_seconds=2.0, evaluate=False, loop_models=("fir",))
+                   seconds=0.02, repeats=1, identify_seconds=2.0, evaluate=False, loop_models=("fir",),
+                   controllers=("none",))   # all seven: 30 s of B = 64 each, ~45 s on the 2-core VM
+    timing = rep["controller_timing"]["none"]
+    assert positive(timing["closed_loop_s"]) and timing["evaluate_s"] >= timing["closed_loop_s"]
+    step = rep["actor_step"]["1"]
+    assert positive(step["controller_us"]) and positive(step["forward_us"]) and step["identical"]
     assert set(rep["plant_steps_per_s"]) == {"1", "64"}
     for key in ("plant_steps_per_s", "plant_steps_per_cpu_s", "plant_steps_per_s_float64", "fir_per_row_steps_per_s",
                 "rig_steps_per_s"):

@@ -82,6 +82,26 @@ def test_a_run_named_with_a_dot_keeps_its_whole_name_for_its_actor_file_and_curv
         f"d-g0.{x}-s0.{ext}" for x in ("99", "999") for ext in ("ckpt", "pt", "curve.csv", "curve.png"))
 
 
+def test_the_learning_curve_png_is_redrawn_only_when_it_would_change(tmp_path):
+    """The CSV is rewritten at every checkpoint; the PNG (0.4-0.7 s to draw) only for new rows, another
+    run name, or a PNG that is gone."""
+    curve = C.Curve()
+    curve.add(plant_steps=80, wall_s=1.0, mean_reward_scaled=-1.0)
+    csv_path, png = curve.write(tmp_path / "r.ckpt")
+    first = png.stat().st_mtime_ns
+    png.write_bytes(b"marker")                  # what a redraw would overwrite
+    curve.write(tmp_path / "r.ckpt")
+    assert png.read_bytes() == b"marker" and csv_path.read_text().count("\n") == 2
+    curve.add(plant_steps=160, wall_s=2.0, mean_reward_scaled=-0.9)
+    curve.write(tmp_path / "r.ckpt")
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_mtime_ns >= first
+    png.unlink()
+    curve.write(tmp_path / "r.ckpt")
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    _, other = curve.write(tmp_path / "s.ckpt")
+    assert other.name == "s.curve.png" and other.read_bytes()[:4] == b"\x89PNG"
+
+
 @pytest.mark.parametrize("agent", ["ddpg", "ppo"])
 def test_periodic_checkpoints_do_not_change_the_training(agent, tmp_path):
     """The run is a function of its seed, not of the wall clock: writing the checkpoint and the actor
@@ -192,23 +212,37 @@ def test_train_command_refuses_an_unknown_agent_with_exit_status_2():
     assert p.returncode == 2 and "unknown agent 'a2c'" in p.stderr
 
 
-def test_train_command_refuses_a_resume_that_asks_for_another_config(tmp_path):
+def _avcbench(capsys, *args) -> tuple[int, str]:
+    """``avcbench ARGS`` in this process (a new interpreter importing torch costs 5-8 s on the 2-core
+    VM; ``test_train_command_refuses_an_unknown_agent_with_exit_status_2`` runs the real one):
+    (exit status, stderr)."""
+    from bench.cli import main as cli_main
+
+    capsys.readouterr()
+    try:
+        cli_main([str(a) for a in args])
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+def test_train_command_refuses_a_resume_that_asks_for_another_config(tmp_path, capsys):
     """--resume continues the checkpoint's config: a --set, --plant or --seed that differs from it is
     refused (exit 2, the checkpoint untouched) rather than dropped; one that matches is accepted."""
     _, out, cfg = _train("ddpg", tmp_path)
     before = out.read_bytes()
 
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "bench.cli", "train", "ddpg", "--out", str(out), "--resume",
-                               "--quiet", *args], cwd=ROOT, capture_output=True, text=True)
+        return _avcbench(capsys, "train", "ddpg", "--out", str(out), "--resume", "--quiet", *args)
 
     for args, what in ((["--set", "gamma=0.5"], "gamma=0.5"), (["--plant", "ode"], "plant='ode'"),
                        (["--seed", "7"], "seed=7")):
-        p = run(*args)
-        assert p.returncode == 2 and what in p.stderr and "own config" in p.stderr, (args, p.stderr)
-        assert len(p.stderr.strip().splitlines()) == 1 and out.read_bytes() == before
-    p = run("--set", f"gamma={cfg.gamma}", "--seed", str(cfg.seed), "--steps", str(cfg.total_steps))
-    assert p.returncode == 0, p.stderr
+        code, err = run(*args)
+        assert code == 2 and what in err and "own config" in err, (args, err)
+        assert len(err.strip().splitlines()) == 1 and out.read_bytes() == before
+    code, err = run("--set", f"gamma={cfg.gamma}", "--seed", str(cfg.seed), "--steps", str(cfg.total_steps))
+    assert code == 0, err
 
 
 def test_a_set_given_again_overrides_the_earlier_value_and_says_so(capsys):
@@ -237,11 +271,12 @@ def test_a_whole_number_in_float_notation_sets_an_integer_setting_and_a_fraction
         check_config(config_from_dict(DDPGConfig, _parse_sets(DDPGConfig, ["num_envs=2.5"])))
 
 
-def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path):
+def test_train_command_refuses_resuming_another_agents_checkpoint(tmp_path, capsys):
     _, out, _ = _train("ddpg", tmp_path)
-    p = subprocess.run([sys.executable, "-m", "bench.cli", "train", "td3", "--out", str(out), "--resume"], cwd=ROOT,
-                       capture_output=True, text=True)
-    assert p.returncode == 2 and "not 'td3'" in p.stderr
+    before = out.read_bytes()
+    code, err = _avcbench(capsys, "train", "td3", "--out", out, "--resume")
+    assert code == 2 and "not 'td3'" in err and len(err.strip().splitlines()) == 1
+    assert out.read_bytes() == before
 
 
 # The policies this revision ships (agents/policies/README.md). A listed file that is missing fails;
@@ -312,6 +347,28 @@ def test_actor_and_actor_controller_refuse_an_observation_of_the_wrong_size():
     with pytest.raises(BadInput, match=r"sensors must have shape \(2, 4\)"):
         ctl.step(np.zeros((2, 3)))
     assert ctl.step(np.zeros((2, 4))).shape == (2, 4)
+
+
+@pytest.mark.parametrize("obs_scale, action_scale_v", [(10.0, 2.0), (0.37, 1.3)])
+def test_the_actor_in_the_loop_computes_its_forward_bit_for_bit(obs_scale, action_scale_v):
+    """ActorController's lean step (the layers' own addmm/tanh, the scalings as float32 products in
+    numpy) returns exactly actor(obs): scores do not depend on which path ran the network."""
+    from agents.mlp import ActorController, ActorMLP
+
+    torch.manual_seed(4)
+    actor = ActorMLP(obs_scale=obs_scale, action_scale_v=action_scale_v).eval()
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.normal_(0, 0.3)
+    ctl = ActorController(actor)
+    g = np.random.default_rng(0)
+    for batch in (1, 3, 64):
+        ctl.reset(batch)
+        for _ in range(60):
+            u = ctl.step(g.normal(0, 0.5, (batch, 4)))
+            with torch.no_grad():
+                want = actor(torch.from_numpy(ctl.observation())).numpy().astype(np.float64)
+            assert u.dtype == np.float64 and np.array_equal(u, want)
 
 
 @pytest.mark.parametrize("agent", ["ddpg", "ppo"])
@@ -717,7 +774,8 @@ def test_the_pole_count_by_the_argument_principle_is_the_loop_matrix_eigenvalue_
     n_checked, counts = 0, set()
     for w in (design_model_weights("fir"), design_model_weights("fir-broadband")[:, :, :150]):
         for jac in jacs:
-            mod = np.abs(np.linalg.eigvals(C.linear_loop_matrix(jac, w)))
+            ev = np.linalg.eigvals(C.linear_loop_matrix(jac, w))
+            mod = np.abs(ev)
             top = float(mod.max())
             for radius in (top - 1e-4, top + 1e-4, 0.95, 0.9998, 1.0, 1.05):
                 if not 0.9 <= radius <= 1.5:
@@ -727,7 +785,6 @@ def test_the_pole_count_by_the_argument_principle_is_the_loop_matrix_eigenvalue_
                 n_checked += 1
                 counts.add(want)
             if 0.9 < top < 1.5:
-                ev = np.linalg.eigvals(C.linear_loop_matrix(jac, w))
                 f_hz = abs(np.angle(ev[np.argmax(np.abs(ev))])) * 1000 / (2 * np.pi)
                 got = C.loop_radius_by_count(jac, w)
                 assert got["radius"] == pytest.approx(top, abs=2e-6)

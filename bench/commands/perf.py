@@ -27,7 +27,7 @@ def command(as_json, seconds, repeats, quick, no_cli):
     if quick:
         kw = dict(plant_batches=(1, 64), env_batches=(1,), rig_batches=(1,), per_row_batches=(64,),
                   memory_batch=64, identify_seconds=2.0, evaluate=False, controllers=(),
-                  loop_models=("fir",))
+                  loop_models=("fir",), actor_batches=(1,))
         seconds, repeats = min(seconds, 0.05), 1
     rep = run_perf(seconds=seconds, repeats=repeats, cli=not no_cli, progress=info, **kw)
     if as_json:
