@@ -61,9 +61,26 @@ class ActorMLP(nn.Module):
                            f"got shape {tuple(obs.shape)}")
         return torch.tanh(self.net(obs * self.obs_scale)) * self.action_scale_v
 
-    def frozen_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(bias, weight.t()) of each Linear layer, detached views of the live weights (no autograd)."""
-        return [(m.bias.detach(), m.weight.detach().t()) for m in self.net if isinstance(m, nn.Linear)]
+
+class FrozenForward:
+    """``actor(obs)`` of a frozen actor, bit for bit, at a third of the cost per call at B = 1 (~50 against
+    ~150-230 us on the 2-core VM): the actor's own torch kernels without module dispatch or autograd
+    (``nn.Linear`` on a 2-D input is ``addmm(bias, x, weight.t())``; tanh in place on each output), and the
+    two scalings as float32 products in numpy, as torch makes them (a float32 tensor times a Python float
+    is a float32 product). The weights are views of the actor's: build it after the last update.
+
+    Call: obs (B, 200) float32 V -> drives (B, 4) float64 V."""
+
+    def __init__(self, actor: ActorMLP):
+        self.layers = [(m.bias.detach(), m.weight.detach().t()) for m in actor.net if isinstance(m, nn.Linear)]
+        self.obs_scale = np.float32(actor.obs_scale)
+        self.action_scale_v = np.float32(actor.action_scale_v)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        h = torch.from_numpy(obs * self.obs_scale)
+        for bias, weight_t in self.layers:
+            h = torch.addmm(bias, h, weight_t).tanh_()      # the last layer too: forward ends in tanh
+        return (h.numpy() * self.action_scale_v).astype(np.float64)
 
 
 def save_actor(path: str | Path, actor: ActorMLP, agent: str, provenance: dict[str, Any]) -> None:
@@ -154,18 +171,7 @@ class ActorController(Controller):
 
             self._observer = DisturbanceObserver(design_model_weights(actor.observe_model), 1)
         self._last_u = np.zeros((1, N_ACTUATORS))
-        # the actor's own torch calls without module dispatch or autograd (nn.Linear on a 2-D input is
-        # addmm(bias, x, weight.t())): the same floats as actor(obs), at ~1/3 of the time per 1 kHz step
-        self._layers = actor.frozen_layers()
-
-    def _act(self, obs: np.ndarray) -> np.ndarray:
-        """actor(obs), bit for bit: (B, 200) float32 V -> (B, 4) float64 V. The two scalings are float32
-        products in numpy, as torch makes them (a float32 tensor times a Python float is a float32 product);
-        the layers are the actor's own torch kernels, tanh in place on each addmm's output."""
-        h = torch.from_numpy(obs * np.float32(self.actor.obs_scale))
-        for bias, weight_t in self._layers:
-            h = torch.addmm(bias, h, weight_t).tanh_()      # the last layer too: forward ends in tanh
-        return (h.numpy() * np.float32(self.actor.action_scale_v)).astype(np.float64)
+        self._forward = FrozenForward(actor)   # actor(obs), bit for bit, without its modules' overhead
 
     def reset(self, batch_size: int) -> None:
         self._hist = np.zeros((batch_size, HISTORY, N_SENSORS))
@@ -188,7 +194,7 @@ class ActorController(Controller):
         self._hist[:, 0] = sensors_v
         if self._observer is not None:
             self._observer.push(sensors_v, self._last_u)   # y(n-1) answered u(n-1)
-        u = self._act(self.observation())
+        u = self._forward(self.observation())
         if self._observer is not None:
             self._last_u = np.clip(u, -DRIVE_LIMIT_V, DRIVE_LIMIT_V)
         return u

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.mlp import HISTORY, OBS_DIM, ActorMLP
+from agents.mlp import HISTORY, OBS_DIM, ActorMLP, FrozenForward
 from plants.errors import BadInput
 from plants.machine import machine_info
 from plants.scenarios import PAPER_SIM1_PEAK_RED_PCT, PAPER_SIM1_RMS_RED_PCT
@@ -685,7 +685,7 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
         yu = np.stack([p.step(drive[:, k]) for k in range(n)], 1)
     p.reset()
     p.manual_seed(seed)
-    hist = torch.zeros(batch, OBS_DIM)
+    hist = np.zeros((batch, OBS_DIM), np.float32)
     yc = np.zeros((batch, n, 4))
     y = np.zeros((batch, 4))
     u = np.zeros((batch, 4))
@@ -696,19 +696,19 @@ def quick_eval(actor: ActorMLP, plant: str = "fir", scenario: str = "sim1", seco
 
         observer = DisturbanceObserver(design_model_weights(actor.observe_model), batch)
     stable = True
-    with torch.no_grad():
-        for k in range(n):
-            if observer is not None:
-                hist = torch.from_numpy(observer.push(y, u))
-            else:
-                hist = torch.cat([torch.from_numpy(y).float(), hist[:, :-4]], 1)
-            u = actor(hist).numpy().astype(np.float64).clip(-2, 2)
-            drive[:, k, 1:] = u
-            y = p.step(drive[:, k])
-            if not np.all(np.isfinite(y)) or np.abs(y).max() > 50:
-                stable = False
-                y = np.nan_to_num(np.clip(y, -50, 50))
-            yc[:, k] = y
+    forward = FrozenForward(actor)       # actor(hist), bit for bit, at a third of the cost per step
+    for k in range(n):
+        if observer is not None:
+            hist = observer.push(y, u)
+        else:
+            hist = np.concatenate([y.astype(np.float32), hist[:, :-4]], 1)
+        u = forward(hist).clip(-2, 2)
+        drive[:, k, 1:] = u
+        y = p.step(drive[:, k])
+        if not np.all(np.isfinite(y)) or np.abs(y).max() > 50:
+            stable = False
+            y = np.nan_to_num(np.clip(y, -50, 50))
+        yc[:, k] = y
     yu, yc = yu[:, n_w:], yc[:, n_w:]
     rms_u, rms_c = np.sqrt((yu**2).mean(1)), np.sqrt((yc**2).mean(1))
     rms_red = 100 * (1 - rms_c / rms_u)
