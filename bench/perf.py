@@ -327,8 +327,8 @@ def actor_step_timing(policy: str = "ddpg", batches=(1, 16), steps: int = 2000, 
     """Microseconds per 1 kHz step of a shipped policy in the loop, medians of ``repeats`` runs of
     ``steps`` steps: ``controller_us`` (``ActorController.step``: the history, the network, the drives)
     beside ``forward_us`` (``actor(obs)`` under ``torch.no_grad``, the network alone through its modules,
-    the path evaluation took before session 26), per batch size. ``identical``: the controller's drives
-    equal the forward's, bit for bit, at every timed step's last observation."""
+    the path evaluation took before session 26), per batch size. ``identical``: at the last step of every repeat the
+    controller's drives equal the forward's of the same observation, bit for bit."""
     import torch
 
     from agents.mlp import ActorController, load_actor
