@@ -920,3 +920,34 @@ def test_train_rerun_records_the_learning_curve_and_the_evaluations(agent, tmp_p
     assert len(reward) >= 2 and len(worst) >= 1
     np.testing.assert_allclose(values("/train/mean_reward_scaled"), reward, rtol=1e-6)
     np.testing.assert_allclose(values("/eval/sim1_worst_psd_pct"), worst, rtol=1e-6)
+
+
+def test_ctrl_c_during_training_leaves_the_last_complete_checkpoint_and_no_temporary_file(tmp_path):
+    """Ctrl-C (SIGINT) in the middle of ``avcbench train``: the command stops with one line, the last
+    checkpoint written loads, and no half-written temporary file is left beside it (every write is a
+    temporary file renamed into place)."""
+    import signal
+    import time
+
+    out = tmp_path / "run.ckpt"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bench.cli", "train", "ddpg", "--plant", "fir", "--steps", "100000000", "--quiet",
+         "--set", "threads=1", "--set", "num_envs=8", "--set", "checkpoint_every_s=0", "--set", "learning_starts=160",
+         "--set", "batch_size=32", "--set", "eval_every_steps=100000000", "--set", "critic_warmup_updates=10",
+         "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert out.exists() and proc.poll() is None, "no checkpoint before the deadline"
+        time.sleep(1.0)                        # checkpoints keep being written: interrupt among them
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1 and err.strip().splitlines()[-1] == "avcbench: aborted", err
+    ck = C.load_checkpoint(out, "ddpg")
+    assert ck["extra"]["steps"] > 0
+    load_actor(C.actor_file_for(out))
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
