@@ -78,7 +78,24 @@ def main(argv=None):
     except click.ClickException as exc:
         click.echo(f"avcbench: error: {exc.format_message()}", err=True)
         sys.exit(1)
+    except Exception as exc:
+        if not _raised_by_an_interrupt(exc):
+            raise
+        click.echo("avcbench: aborted", err=True)
+        sys.exit(1)
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _raised_by_an_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised while a Ctrl-C (KeyboardInterrupt) was being handled: a library's
+    handler can replace it (TorchRL's value estimator raises a RuntimeError from inside its except)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 if __name__ == "__main__":

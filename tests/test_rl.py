@@ -951,3 +951,18 @@ def test_ctrl_c_during_training_leaves_the_last_complete_checkpoint_and_no_tempo
     assert ck["extra"]["steps"] > 0
     load_actor(C.actor_file_for(out))
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+def test_an_error_raised_while_a_ctrl_c_is_handled_still_reads_as_aborted():
+    """A library's handler can replace the KeyboardInterrupt (TorchRL's value estimator raised a
+    RuntimeError from inside its except when Ctrl-C landed there): the CLI still says aborted."""
+    from bench.cli import _raised_by_an_interrupt
+
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("Converting a tensordict to boolean value is not permitted")  # noqa: B904
+    except RuntimeError as exc:
+        assert _raised_by_an_interrupt(exc)
+    assert not _raised_by_an_interrupt(RuntimeError("a plain failure"))
