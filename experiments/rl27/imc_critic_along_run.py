@@ -129,7 +129,7 @@ def main(paths) -> None:
         prev = (jac, m_c, m_1)
         saved[str(steps)] = np.stack([jac, m_c, m_ex, m_1])
         print(f"{steps:>8d} plant-steps: loop {float(np.mean(y[:t] ** 2)) / base:.3f} of uncontrolled; "
-              f"|J| {float(torch.linalg.norm(torch.autograd.functional.jacobian(actor, torch.zeros(obs.shape[-1])))):.3f}; "
+              f"|J| {np.linalg.norm(jac):.3f}; "
               f"cos(sample) {cos(g_c_beh, g_ex):+.3f}; cos(actor) {cos(m_c, m_ex):+.3f}; "
               f"cos(descent) {cos(m_c, m_1):+.3f}; cos(exact gamma, descent) {cos(m_ex, m_1):+.3f}; ratio {ratio:.2f}; "
               f"per actuator cos(actor) {', '.join(f'{cos(m_c[k], m_ex[k]):+.2f}' for k in range(N_ACT))}" + step,

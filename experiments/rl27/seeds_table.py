@@ -1,5 +1,5 @@
 """Per-seed rows and the cell medians of actor files on fir/sim1 (30 s after 5 s, `avcbench evaluate`),
-with the rig's RMS range (an emulated experiment). Table 2 cells are counted against the paper's
+with the rig's RMS range (an emulated experiment), each file's selection and actor hash. Table 2 cells are counted against the paper's
 (*quoted*) ``rl_common.PAPER_SIM1_PEAK_RED_PCT``.
 
     .venv/bin/python experiments/rl27/seeds_table.py ACTOR.pt ...
@@ -11,6 +11,7 @@ import sys
 import numpy as np
 
 from agents import rl_common as C
+from agents.mlp import actor_hash, load_actor
 
 
 def evaluate(path: str, plant: str) -> dict:
@@ -33,9 +34,11 @@ def main(paths) -> None:
         rig = np.array(evaluate(p, "rig")["rms"]["reduction_pct"])
         all_rms.append(rms)
         all_peaks.append(peaks)
+        actor, meta = load_actor(p)
         miss = [f"s{i + 1}@{['52', '55', '58'][j]}" for i in range(4) for j in range(3) if peaks[i, j] < paper[i, j]]
         print(f"| {p} | {' / '.join(f'{x:.1f}' for x in rms)} | {peaks.min():.1f} | {int((peaks >= paper).sum())} "
-              f"(misses {', '.join(miss) or 'none'}) | {rig.min():.1f} to {rig.max():.1f} |")
+              f"(misses {', '.join(miss) or 'none'}) | {rig.min():.1f} to {rig.max():.1f} | "
+              f"{meta['provenance'].get('selected')} | {actor_hash(actor)} |")
     rms, peaks = np.median(all_rms, 0), np.median(all_peaks, 0)
     print(f"| median | {' / '.join(f'{x:.1f}' for x in rms)} | {peaks.min():.1f} | {int((peaks >= paper).sum())} | |")
 
