@@ -20,8 +20,9 @@ import os
 import shutil
 import subprocess
 import sysconfig
-import tempfile
 from pathlib import Path
+
+from plants.fileio import atomic_path
 
 SOURCE = Path(__file__).resolve().parent / "csrc" / "fir_step.c"
 CFLAGS = ("-O3", "-std=gnu11", "-shared", "-fPIC", "-pthread")
@@ -57,17 +58,10 @@ def _build(cc: str, flags: tuple[str, ...], tag: str) -> Path:
     out = cache_dir() / f"fir_step-{tag}-{key}{suffix}"
     if out.is_file():
         return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".fir_step-{key}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
-        proc = subprocess.run([cc, *flags, "-o", tmp, str(SOURCE)], capture_output=True, text=True, timeout=120)
+    with atomic_path(out) as tmp:   # another process sees no file or the whole file
+        proc = subprocess.run([cc, *flags, "-o", str(tmp), str(SOURCE)], capture_output=True, text=True, timeout=120)
         if proc.returncode != 0:
             raise RuntimeError(f"{cc} failed: {(proc.stderr.strip().splitlines() or ['?'])[-1][:200]}")
-        os.replace(tmp, out)  # atomic: another process sees no file or the whole file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return out
 
 

@@ -56,28 +56,57 @@ def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -
     os.unlink(probe)
 
 
+def _defer_sigint() -> Any:
+    """Block SIGINT in this thread; returns the mask to restore (``None`` where signals cannot be
+    masked). A Ctrl-C that arrives while blocked is delivered when the mask is restored."""
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):
+        return None
+    return signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+
+
+def _restore_sigint(mask: Any) -> None:
+    import signal
+
+    if mask is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, else delete it.
 
     ``suffix`` defaults to the target's own suffix (numpy appends ``.npz`` when it is missing). A
     target that cannot be written (missing or read-only folder, a file in the way) raises ``BadInput``.
+    A Ctrl-C at any point leaves either the old target or the new one, and no temporary file: it is
+    held off from the temporary file's creation until the cleanup below can catch it.
     """
     target = Path(path)
+    mask = _defer_sigint()
+    tmp = None
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix if suffix is not None else target.suffix,
-                                   dir=target.parent)
-    except FileExistsError as exc:
-        raise BadInput(f"{target}: cannot write it ({exc.filename} is a file, not a folder)") from None
-    except OSError as exc:
-        raise BadInput(f"{target}: cannot write it ({_reason(exc)})") from None
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; results are ordinary files
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.",
+                                       suffix=suffix if suffix is not None else target.suffix, dir=target.parent)
+        except FileExistsError as exc:
+            raise BadInput(f"{target}: cannot write it ({exc.filename} is a file, not a folder)") from None
+        except OSError as exc:
+            raise BadInput(f"{target}: cannot write it ({_reason(exc)})") from None
+        os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; results are ordinary files
+    except BaseException:
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        _restore_sigint(mask)
+        raise
     tmp_path = Path(tmp)
     try:
+        _restore_sigint(mask)   # a Ctrl-C held off above is raised here, inside the cleanup's reach
         yield tmp_path
         try:
             os.replace(tmp_path, target)
