@@ -57,20 +57,35 @@ def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -
 
 
 def _defer_sigint() -> Any:
-    """Block SIGINT in this thread; returns the mask to restore (``None`` where signals cannot be
-    masked). A Ctrl-C that arrives while blocked is delivered when the mask is restored."""
-    import signal
+    """Hold Ctrl-C off: SIGINT's Python handler is swapped for one that only records it. Returns what
+    ``_restore_sigint`` needs (``None`` outside the main thread, where no KeyboardInterrupt is raised, or
+    where the handler is not Python's and so cannot be put back).
 
-    if not hasattr(signal, "pthread_sigmask"):
+    The signal mask is left alone: a masked SIGINT goes to another thread, and the main thread still
+    raises at its next bytecode; and a child process started meanwhile would inherit the mask."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
         return None
-    return signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    held: list = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    return old, held
 
 
-def _restore_sigint(mask: Any) -> None:
+def _restore_sigint(state: Any) -> None:
+    """Put SIGINT's handler back and deliver a Ctrl-C held off meanwhile (KeyboardInterrupt by default)."""
     import signal
 
-    if mask is not None:
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+    if state is None:
+        return
+    old, held = state
+    signal.signal(signal.SIGINT, old)   # a Ctrl-C pending at this call still reaches the recorder
+    if held:
+        if callable(old):
+            old(signal.SIGINT, None)
+        elif old == signal.SIG_DFL:
+            signal.raise_signal(signal.SIGINT)
 
 
 @contextlib.contextmanager
@@ -83,7 +98,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     held off from the temporary file's creation until the cleanup below can catch it.
     """
     target = Path(path)
-    mask = _defer_sigint()
+    held = _defer_sigint()
     tmp = None
     try:
         try:
@@ -102,11 +117,11 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
-        _restore_sigint(mask)
+        _restore_sigint(held)
         raise
     tmp_path = Path(tmp)
     try:
-        _restore_sigint(mask)   # a Ctrl-C held off above is raised here, inside the cleanup's reach
+        _restore_sigint(held)   # a Ctrl-C held off above is raised here, inside the cleanup's reach
         yield tmp_path
         try:
             os.replace(tmp_path, target)

@@ -934,7 +934,9 @@ def test_ctrl_c_during_training_leaves_the_last_complete_checkpoint_and_no_tempo
         [sys.executable, "-m", "bench.cli", "train", "ddpg", "--plant", "fir", "--steps", "100000000", "--quiet",
          "--set", "threads=1", "--set", "num_envs=8", "--set", "checkpoint_every_s=0", "--set", "learning_starts=160",
          "--set", "batch_size=32", "--set", "eval_every_steps=100000000", "--set", "critic_warmup_updates=10",
-         "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+         "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # a runner started in the background ignores SIGINT, and a child inherits that: give it Ctrl-C
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 240
         while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
